@@ -57,6 +57,6 @@ def model_cache() -> Path | None:
 
 @pytest.fixture(scope="session")
 def estimator(model_cache: Path | None) -> Any:
-    from xnect.pipeline.perframe import load_default_estimator
+    from xnect.pipeline.loading import load_default_estimator
 
     return load_default_estimator(cache_dir=model_cache)

@@ -58,6 +58,7 @@ class FrameResult(_Wire):
     processed_us: int | None = None
     width: int
     height: int
+    source: str | None = None
     people: list[PersonResult]
     dropped: int | None = None
 

@@ -136,7 +136,7 @@ def time_scenes(
 
 
 def bench_pipeline(args: argparse.Namespace) -> dict[str, Any]:
-    from xnect.pipeline.perframe import load_default_estimator
+    from xnect.pipeline.loading import load_default_estimator
 
     t0 = time.perf_counter()
     estimator = load_default_estimator(_cache(args), estimator_options(args))
@@ -391,7 +391,7 @@ def bench_people(args: argparse.Namespace, estimator: Any = None) -> dict[str, A
     if data is None:
         raise SystemExit("xnect bench people: ../shared/data not found (set XNECT_SHARED_DATA)")
     if estimator is None:
-        from xnect.pipeline.perframe import load_default_estimator
+        from xnect.pipeline.loading import load_default_estimator
 
         estimator = load_default_estimator(_cache(args), estimator_options(args))
     counts = parse_counts(getattr(args, "people", None) or "1-10")
@@ -480,7 +480,7 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
     if data is None:
         raise SystemExit("xnect bench mediapipe: ../shared/data not found")
     if estimator is None:
-        from xnect.pipeline.perframe import load_default_estimator
+        from xnect.pipeline.loading import load_default_estimator
 
         estimator = load_default_estimator(_cache(args), estimator_options(args))
     python = bench_venv_python(_cache(args))
@@ -699,7 +699,7 @@ def bench_sessions(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def bench_all(args: argparse.Namespace) -> dict[str, Any]:
-    from xnect.pipeline.perframe import load_default_estimator
+    from xnect.pipeline.loading import load_default_estimator
 
     t0 = time.perf_counter()
     estimator = load_default_estimator(_cache(args), estimator_options(args))

@@ -55,14 +55,25 @@ def build_parser() -> argparse.ArgumentParser:
     models = sub.add_parser("models", help="build and inspect the pretrained models")
     msub = models.add_subparsers(dest="models_command", required=True)
     p = msub.add_parser("build", help="fetch, convert, verify and cache the default models")
-    p.add_argument("--cache-dir", default=None, help="cache folder (default: $XNECT_CACHE_DIR "
-                   "or the XDG cache dir)")
+    p.add_argument(
+        "--cache-dir",
+        default=None,
+        help="cache folder (default: $XNECT_CACHE_DIR or the XDG cache dir)",
+    )
     p.add_argument("--force", action="store_true", help="rebuild even when the cache is valid")
-    p.add_argument("--refetch", action="store_true",
-                   help="fetch again cached packages whose checksum differs (instead of failing)")
-    p.add_argument("--only", action="append", default=None, metavar="NAME",
-                   help="build only this model (repeatable; e.g. blazepose_full, or "
-                   "blazepose_detector, which is not built by default)")
+    p.add_argument(
+        "--refetch",
+        action="store_true",
+        help="fetch again cached packages whose checksum differs (instead of failing)",
+    )
+    p.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="build only this model (repeatable; e.g. blazepose_full, or "
+        "blazepose_detector, which is not built by default)",
+    )
     p.set_defaults(func=_cmd_models_build)
 
     p = sub.add_parser("process", help="run the pipeline on an image, a folder or a video")
@@ -73,51 +84,90 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", default="default", help="model family or folder")
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--no-track", action="store_true", help="per-frame output only (no Stage III)")
-    p.add_argument("--providers", default=None,
-                   help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)")
+    p.add_argument(
+        "--photos",
+        action="store_true",
+        help="a folder of same-size images holds unrelated photos, not one sequence",
+    )
+    p.add_argument(
+        "--providers",
+        default=None,
+        help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
+    )
     p.add_argument("--precision", choices=["fp32", "fp16"], default=None)
     p.set_defaults(func=_cmd_process)
 
     p = sub.add_parser("serve", help="run the worker: HTTP/WebSocket API and zenoh bus")
-    p.add_argument("--host", default=None,
-                   help="listen address (default: $XNECT_HOST or 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None,
-                   help="HTTP port (default: $XNECT_PORT or 8000)")
-    p.add_argument("--zenoh-listen", action="append", default=None,
-                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument(
+        "--host", default=None, help="listen address (default: $XNECT_HOST or 127.0.0.1)"
+    )
+    p.add_argument(
+        "--port", type=int, default=None, help="HTTP port (default: $XNECT_PORT or 8000)"
+    )
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
     p.add_argument("--zenoh-connect", action="append", default=None)
     p.add_argument("--models", default="default")
     p.add_argument("--cache-dir", default=None)
-    p.add_argument("--api-key", action="append", default=None,
-                   help="bearer API key (repeatable); required when --host is not loopback")
+    p.add_argument(
+        "--api-key",
+        action="append",
+        default=None,
+        help="bearer API key (repeatable); required when --host is not loopback",
+    )
     p.add_argument("--data-dir", default=None, help="clip uploads, results and job database")
     p.add_argument("--worker-id", default=None, help="zenoh worker id (default: random)")
     p.add_argument("--public-url", default=None, help="base URL clients reach this worker at")
     p.add_argument("--max-sessions", type=int, default=None)
-    p.add_argument("--session-idle-s", type=float, default=None,
-                   help="idle sessions expire after this many seconds")
+    p.add_argument(
+        "--session-idle-s",
+        type=float,
+        default=None,
+        help="idle sessions expire after this many seconds",
+    )
     p.add_argument("--max-frame-bytes", type=int, default=None)
     p.add_argument("--max-clip-bytes", type=int, default=None)
     p.add_argument("--inference-threads", type=int, default=None)
-    p.add_argument("--providers", default=None,
-                   help="ONNX Runtime execution providers in order, e.g. trt,cuda,cpu "
-                   "(default: $XNECT_PROVIDERS or cpu)")
-    p.add_argument("--precision", choices=["fp32", "fp16"], default=None,
-                   help="model precision (fp16: converted on first use; default fp32)")
-    p.add_argument("--batch-window-ms", type=float, default=None,
-                   help="wait up to this long for other sessions' frames to batch them (0)")
+    p.add_argument(
+        "--providers",
+        default=None,
+        help="ONNX Runtime execution providers in order, e.g. trt,cuda,cpu "
+        "(default: $XNECT_PROVIDERS or cpu)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "fp16"],
+        default=None,
+        help="model precision (fp16: converted on first use; default fp32)",
+    )
+    p.add_argument(
+        "--batch-window-ms",
+        type=float,
+        default=None,
+        help="wait up to this long for other sessions' frames to batch them (0)",
+    )
     p.add_argument("--log-format", choices=["json", "text"], default=None)
     p.add_argument("--no-zenoh", action="store_true", help="HTTP/WebSocket only")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("bench", help="benchmarks; prints JSON figures")
-    p.add_argument("what", nargs="?", default="pipeline",
-                   help="pipeline, people, mediapipe, sessions, stage3, all, backbone, "
-                   "native_people")
+    p.add_argument(
+        "what",
+        nargs="?",
+        default="pipeline",
+        help="pipeline, people, mediapipe, sessions, stage3, all, backbone, native_people",
+    )
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--frames", type=int, default=30)
-    p.add_argument("--providers", default=None,
-                   help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)")
+    p.add_argument(
+        "--providers",
+        default=None,
+        help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
+    )
     p.add_argument("--precision", choices=["fp32", "fp16"], default=None)
     p.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     p.add_argument("--landmarks", choices=["lite", "full", "heavy"], default=None)
@@ -132,11 +182,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train the native XNect networks (needs the train extra)")
     tsub = train.add_subparsers(dest="train_command", required=True)
-    p = tsub.add_parser("distill", help="label your videos with the default pipeline, train the "
-                        "native networks on the labels, export an ONNX model folder")
+    p = tsub.add_parser(
+        "distill",
+        help="label your videos with the default pipeline, train the "
+        "native networks on the labels, export an ONNX model folder",
+    )
     p.add_argument("--videos", required=True, help="folder of videos/images (or one file)")
-    p.add_argument("--out", required=True, help="output model folder (also holds checkpoint.pt; "
-                   "an existing checkpoint is resumed)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output model folder (also holds checkpoint.pt; an existing checkpoint is resumed)",
+    )
     p.add_argument("--steps", type=int, default=300, help="optimiser steps in total")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=3e-3)
@@ -145,15 +201,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-video", type=int, default=60, help="frames labelled per video")
     p.add_argument("--holdout", type=float, default=0.2, help="share of frames held out")
     p.add_argument("--max-side", type=int, default=0, help="downsize larger frames (0: keep)")
-    p.add_argument("--teacher-long-side", type=int, default=384,
-                   help="MoveNet input long side of the teacher")
-    p.add_argument("--dense", action="store_true",
-                   help="channel-dense location-map supervision instead of channel-sparse")
-    p.add_argument("--norm", choices=["batch", "group"], default="group",
-                   help="normalisation layers: group (consistent on short CPU runs with small "
-                   "batches) or batch (the paper's)")
-    p.add_argument("--fg-weight", type=float, default=20.0,
-                   help="extra weight of person pixels in the heatmap/PAF loss (0: plain L2)")
+    p.add_argument(
+        "--teacher-long-side", type=int, default=384, help="MoveNet input long side of the teacher"
+    )
+    p.add_argument(
+        "--dense",
+        action="store_true",
+        help="channel-dense location-map supervision instead of channel-sparse",
+    )
+    p.add_argument(
+        "--norm",
+        choices=["batch", "group"],
+        default="group",
+        help="normalisation layers: group (consistent on short CPU runs with small "
+        "batches) or batch (the paper's)",
+    )
+    p.add_argument(
+        "--fg-weight",
+        type=float,
+        default=20.0,
+        help="extra weight of person pixels in the heatmap/PAF loss (0: plain L2)",
+    )
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--threads", type=int, default=1, help="torch / ONNX Runtime threads")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")

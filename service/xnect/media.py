@@ -33,7 +33,10 @@ class Frame:
 
 @dataclass(frozen=True)
 class MediaInfo:
-    kind: str  # "image", "folder" or "video"
+    """kind: "image", "video", "folder" (same-size images: one sequence, 30 fps) or
+    "photos" (a folder of images of different sizes: each photo on its own)."""
+
+    kind: str
     frame_count: int | None
     fps: float | None
 
@@ -66,7 +69,8 @@ def probe(path: Path) -> MediaInfo:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
-        return MediaInfo("folder", len(_folder_images(path)), None)
+        files = _folder_images(path)
+        return MediaInfo("folder" if _same_size(files) else "photos", len(files), None)
     if path.suffix.lower() in IMAGE_SUFFIXES:
         return MediaInfo("image", 1, None)
     cap = cv2.VideoCapture(str(path))
@@ -78,6 +82,18 @@ def probe(path: Path) -> MediaInfo:
         return MediaInfo("video", count if count > 0 else None, fps if fps > 0 else None)
     finally:
         cap.release()
+
+
+def _same_size(files: list[Path]) -> bool:
+    """Whether every readable image of ``files`` has the same width and height."""
+    sizes = set()
+    for f in files:
+        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if image is not None:
+            sizes.add(image.shape[:2])
+        if len(sizes) > 1:
+            return False
+    return True
 
 
 def _folder_images(path: Path) -> list[Path]:
@@ -94,7 +110,7 @@ def iter_frames(path: Path) -> Iterator[Frame]:
     if info.kind == "image":
         yield Frame(0, 0, read_image(path), str(path))
         return
-    if info.kind == "folder":
+    if info.kind in ("folder", "photos"):
         files = _folder_images(path)
         if not files:
             kinds = ", ".join(sorted(IMAGE_SUFFIXES))

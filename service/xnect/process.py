@@ -3,11 +3,17 @@
 Writes one JSON object per frame (JSON lines) to stdout or --out; with Stage III (videos, by
 default) people carry stable ids, camera-frame positions and joint angles; `--format bvh
 --out DIR` writes one BVH per person id.
+
+Inputs: an image; a video; a folder. A folder whose images all have the same size is one
+sequence (frames of a video at 30 fps, tracked); a folder of images of different sizes, or
+any folder with ``--photos``, is a set of unrelated photos: each is processed alone, every
+proposal pass on each, and reported at its own size with its file name (``source``).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from collections.abc import Iterator
@@ -16,11 +22,13 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 from xnect.media import InputError, iter_frames, probe
-from xnect.wire import FrameResult, people_from_poses
+from xnect.pipeline.schedule import PersonStream, ScheduleOptions
+from xnect.wire import FrameResult
 
 if TYPE_CHECKING:
     from xnect.media import Frame
     from xnect.pipeline.types import PoseEstimator
+    from xnect.worker.stage3 import SessionTracker
 
 
 def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
@@ -36,54 +44,50 @@ def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | No
     return fx, fy, cx, cy
 
 
-def per_frame_results(
-    estimator: PoseEstimator, frames: Iterator[Frame], stream: bool
-) -> Iterator[tuple[Frame, FrameResult]]:
-    """Stage I/II only: root-relative 3D, no identities. stream: consecutive frames of one
-    video (each reuses the previous frame's person regions), not independent images."""
-    regions = None
+def frame_results(
+    estimator: PoseEstimator,
+    frames: Iterator[Frame],
+    stream: PersonStream,
+    tracker: SessionTracker,
+    photos: bool = False,
+) -> Iterator[tuple[FrameResult, list[object]]]:
+    """Each frame's result and the tracker's own per-person objects (for BVH).
+
+    stream: the Stage I/II state (what regions to follow, when to run the proposals);
+    tracker: Stage III (ids, camera-frame joints, rotations) or the per-frame stand-in;
+    photos: unrelated photos, each reported at its own size with its file name."""
     for frame in frames:
-        (poses,) = estimator.estimate([frame.image], priors=[regions])
-        regions = poses.regions if stream else None
+        prior, plan = stream.next()
+        (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
+        stream.update(poses)
+        people, tracked = tracker.update(frame.image, poses, frame.timestamp_us)
         h, w = frame.image.shape[:2]
-        yield frame, FrameResult(
-            frame=frame.index,
-            timestamp_us=frame.timestamp_us,
-            width=w,
-            height=h,
-            people=people_from_poses(poses),
+        yield (
+            FrameResult(
+                frame=frame.index,
+                timestamp_us=frame.timestamp_us,
+                width=w,
+                height=h,
+                source=Path(frame.source).name if photos else None,
+                people=people,
+            ),
+            tracked,
         )
 
 
-def tracked_results(
-    estimator: PoseEstimator,
-    frames: Iterator[Frame],
-    intrinsics: tuple[float, float, float, float] | None,
-    size: tuple[int, int],
-) -> Iterator[tuple[Frame, FrameResult, list[object]]]:
-    """Stage I/II + Stage III: stable ids, camera-frame joints, rotations and DOFs."""
-    from xnect.tracking.camera import Camera
-    from xnect.tracking.tracker import Tracker
-    from xnect.tracking.wire import tracked_to_wire
+def stage3_tracker(
+    intrinsics: tuple[float, float, float, float] | None, size: tuple[int, int], fov_deg: float
+) -> SessionTracker:
+    """The worker's Stage III tracker for a w × h video (intrinsics in px, else a horizontal
+    field of view of fov_deg degrees)."""
+    from xnect.wire import CameraIn, Intrinsics, SessionOptions
+    from xnect.worker.stage3 import make_tracker, resolve_camera
 
     w, h = size
-    if intrinsics is not None:
-        camera = Camera(*intrinsics, width=w, height=h)
-    else:
-        camera = Camera.from_fov(w, h)  # the stated default: 60° horizontal field of view
-    tracker = Tracker(camera)
-    regions = None
-    for frame in frames:
-        (poses,) = estimator.estimate([frame.image], priors=[regions])
-        regions = poses.regions
-        tracked = tracker.update(frame.image, poses, frame.timestamp_us)
-        yield frame, FrameResult(
-            frame=frame.index,
-            timestamp_us=frame.timestamp_us,
-            width=w,
-            height=h,
-            people=[tracked_to_wire(p) for p in tracked],
-        ), list(tracked)
+    k = None if intrinsics is None else Intrinsics(fx=intrinsics[0], fy=intrinsics[1],
+                                                   cx=intrinsics[2], cy=intrinsics[3])  # fmt: skip
+    camera = resolve_camera(CameraIn(width=w, height=h, intrinsics=k), fov_deg)
+    return make_tracker(camera, None, SessionOptions())
 
 
 def _progress(total: int | None, enabled: bool) -> object:
@@ -95,44 +99,49 @@ def _progress(total: int | None, enabled: bool) -> object:
 def run(args: argparse.Namespace, out: IO[str]) -> int:
     source = Path(args.input)
     info = probe(source)
+    photos = (
+        info.kind == "image"
+        or info.kind == "photos"
+        or (info.kind == "folder" and getattr(args, "photos", False))
+    )
     intrinsics = parse_intrinsics(args.intrinsics)
-    if args.format == "bvh" and (args.out is None or info.kind == "image"):
-        raise InputError("--format bvh needs a video or folder input and --out DIR")
-
-    import os
+    if args.format == "bvh" and (args.out is None or photos):
+        raise InputError("--format bvh needs a video or a folder of frames and --out DIR")
 
     from xnect.pipeline.loading import load_estimator
+    from xnect.settings import Settings
 
+    settings = Settings.model_validate({})  # XNECT_PROVIDERS, XNECT_PRECISION, XNECT_PROPOSAL_*, …
     estimator = load_estimator(
-        args.models, args.cache_dir,
-        providers=getattr(args, "providers", None) or os.environ.get("XNECT_PROVIDERS"),
-        precision=getattr(args, "precision", None) or os.environ.get("XNECT_PRECISION", "fp32"),
+        args.models, args.cache_dir or settings.cache_dir, settings.inference_threads,
+        getattr(args, "providers", None) or settings.providers,
+        getattr(args, "precision", None) or settings.precision,
     )  # fmt: skip
     frames = iter_frames(source)
-    track = info.kind != "image" and not args.no_track
-    show_progress = info.kind != "image" and sys.stderr.isatty()
-    bar = _progress(info.frame_count, show_progress)
+    track = not photos and not args.no_track
+    if track:
+        first = next(frames)
+        h, w = first.image.shape[:2]
+        frames = itertools.chain([first], frames)
+        tracker = stage3_tracker(intrinsics, (w, h), settings.default_fov_deg)
+        stream = PersonStream(
+            ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
+        )
+    else:
+        from xnect.worker.stage3 import PerFrameTracker
+
+        tracker = PerFrameTracker()
+        # photos: each on its own; --no-track video: every proposal pass on every frame
+        stream = PersonStream(ScheduleOptions(1, 1), follow=not photos)
+    bar = _progress(info.frame_count, info.kind != "image" and sys.stderr.isatty())
     history: list[list[object]] = []
     try:
-        if track:
-            first = next(frames)
-            h, w = first.image.shape[:2]
-
-            def chained() -> Iterator[Frame]:
-                yield first
-                yield from frames
-
-            stream = tracked_results(estimator, chained(), intrinsics, (w, h))
-            for _frame, result, tracked in stream:
-                if args.format == "jsonl":
-                    out.write(result.model_dump_json(exclude_none=True) + "\n")
-                else:
-                    history.append(tracked)
-                bar.update(1)  # type: ignore[attr-defined]
-        else:
-            for _frame, result in per_frame_results(estimator, frames, info.kind == "video"):
+        for result, tracked in frame_results(estimator, frames, stream, tracker, photos):
+            if args.format == "jsonl":
                 out.write(result.model_dump_json(exclude_none=True) + "\n")
-                bar.update(1)  # type: ignore[attr-defined]
+            else:
+                history.append(tracked)
+            bar.update(1)  # type: ignore[attr-defined]
     finally:
         bar.close()  # type: ignore[attr-defined]
     if args.format == "bvh":

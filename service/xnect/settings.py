@@ -81,6 +81,12 @@ class Settings(BaseSettings):
     )
     max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024)
     clip_batch: int = Field(4, ge=1, description="clip frames per step between live batches")
+    proposal_whole_every: int = Field(
+        3, ge=1, description="frames between whole-frame person proposals of a tracked stream"
+    )
+    proposal_sweep_frames: int = Field(
+        15, ge=0, description="frames over which a tracked stream sweeps the native-scale tiles"
+    )
     default_fov_deg: float = Field(DEFAULT_FOV_DEG, gt=1.0, lt=179.0)
     log_format: str = Field("json", pattern="^(json|text)$")
 

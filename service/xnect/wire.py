@@ -51,6 +51,9 @@ class FrameResult(BaseModel):
     processed_us: int | None = Field(default=None, description="server wall clock when done, µs")
     width: int
     height: int
+    source: str | None = Field(
+        default=None, description="file name of the photo (`xnect process` on photos)"
+    )
     people: list[PersonResult]
     dropped: int | None = Field(
         default=None, description="frames of this session dropped so far (live sessions only)"
@@ -145,6 +148,14 @@ class SessionOptions(BaseModel):
         default=None, gt=0, description="1€ filter min cutoff, Hz"
     )
     filter_beta: float | None = Field(default=None, ge=0, description="1€ filter speed coefficient")
+    proposal_whole_every: int | None = Field(
+        default=None, ge=1, le=1000,
+        description="frames between whole-frame person proposals (default: the worker's)",
+    )  # fmt: skip
+    proposal_sweep_frames: int | None = Field(
+        default=None, ge=0, le=10000,
+        description="frames over which the native-scale tiles are swept (0: no sweep)",
+    )  # fmt: skip
 
 
 class SessionCreate(BaseModel):

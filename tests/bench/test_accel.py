@@ -90,7 +90,8 @@ def test_estimator_asked_for_gpus_runs_on_the_cpu_and_says_so(
     model_cache: Path | None, shared_data: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     from xnect.media import read_image
-    from xnect.pipeline.perframe import EstimatorOptions, load_default_estimator
+    from xnect.pipeline.loading import load_default_estimator
+    from xnect.pipeline.perframe import EstimatorOptions
 
     opts = EstimatorOptions(providers=parse_providers("trt,cuda"), threads=1)
     with caplog.at_level(logging.WARNING, logger="xnect.accel"):

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 from xnect.pipeline.blazepose import Rois
 from xnect.pipeline.perframe import EstimatorOptions, distinct_people, merge_regions
+from xnect.pipeline.schedule import PersonStream
 
 
 def rois(rows: list[tuple[float, float, float, float]]) -> Rois:
@@ -44,7 +45,9 @@ def test_distinct_people_drops_the_weaker_of_two_coinciding_regions() -> None:
 
 
 def test_regions_keep_people_found_across_a_real_video(estimator: Any, vtest_avi: Path) -> None:
-    """vtest.avi: small walking people the detector finds only now and then on its own."""
+    """vtest.avi: small walking people. Every proposal pass alone on each frame, the same with
+    the previous frame's regions, and the tracked-stream schedule (proposals only now and
+    then, people followed from their regions) find most of the same people."""
     cap = cv2.VideoCapture(str(vtest_avi))
     frames = [cap.read()[1] for _ in range(40)]
     cap.release()
@@ -59,9 +62,21 @@ def test_regions_keep_people_found_across_a_real_video(estimator: Any, vtest_avi
         c = poses.joints_2d[:, 0]
         d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(poses)) * 1e9
         assert np.all(d > 5.0)
+    stream, streamed, looked = PersonStream(), [], 0
+    for f in frames:
+        prior, plan = stream.next()
+        looked += plan.whole
+        (poses,) = estimator.estimate([f], priors=[prior], plans=[plan])
+        stream.update(poses)
+        streamed.append(len(poses))
     print(
-        f"people per frame: {np.mean(alone):.2f} alone, {np.mean(carried):.2f} with regions; "
-        f"frames with nobody: {alone.count(0)} vs {carried.count(0)}"
+        f"people per frame: {np.mean(alone):.2f} alone, {np.mean(carried):.2f} with regions, "
+        f"{np.mean(streamed):.2f} followed (whole-frame proposals on {looked} of 40 frames); "
+        f"frames with nobody: {alone.count(0)}, {carried.count(0)}, {streamed.count(0)}"
     )
-    assert np.mean(carried) >= 1.3 * np.mean(alone)
-    assert carried.count(0) < alone.count(0)
+    assert np.mean(alone) >= 2.5  # MoveNet on the whole frame alone found 1.3
+    assert np.mean(carried) >= np.mean(alone)
+    # following misses some small people between sweeps (measured 2.40 vs 2.92 alone)
+    assert np.mean(streamed) >= 0.75 * np.mean(alone)
+    assert looked < 20
+    assert carried.count(0) == streamed.count(0) == 0

@@ -12,7 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from xnect.pipeline.perframe import EstimatorOptions, load_default_estimator
+from xnect.pipeline.loading import load_default_estimator
+from xnect.pipeline.perframe import EstimatorOptions
 from xnect.pipeline.types import FramePoses
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
 from xnect.tracking.camera import Camera

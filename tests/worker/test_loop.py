@@ -41,6 +41,7 @@ class RecordingEstimator:
         frames: Sequence[np.ndarray],
         timings: StageTimings | None = None,
         priors: Sequence[np.ndarray | None] | None = None,
+        plans: Sequence[object] | None = None,
     ) -> list[FramePoses]:
         if self.gate is not None:
             self.gate.wait(10)
@@ -168,7 +169,7 @@ def test_session_limit_unknown_and_deleted_sessions() -> None:
 
 def test_estimator_failure_is_reported_per_frame_and_the_loop_goes_on() -> None:
     class Flaky(RecordingEstimator):
-        def estimate(self, frames, timings=None, priors=None):  # type: ignore[no-untyped-def]
+        def estimate(self, frames, timings=None, priors=None, plans=None):  # type: ignore[no-untyped-def]
             if any(f[0, 0, 0] == 255 for f in frames):
                 raise RuntimeError("boom")
             return super().estimate(frames, timings)

@@ -314,10 +314,13 @@ def distill(
     t0 = time.perf_counter()
     frames = collect_frames(Path(videos), options.per_video, options.max_side)
     if teacher_factory is None:
-        from xnect.pipeline.perframe import EstimatorOptions, load_default_estimator
+        from xnect.pipeline.loading import load_default_estimator
+        from xnect.pipeline.perframe import EstimatorOptions
+        from xnect.pipeline.proposals import ProposalOptions
 
         def teacher_factory() -> PoseEstimator:
-            opts = EstimatorOptions(threads=options.threads, long_side=options.teacher_long_side)
+            proposals = ProposalOptions(whole_side=options.teacher_long_side)
+            opts = EstimatorOptions(threads=options.threads, proposals=proposals)
             return load_default_estimator(None, opts)
 
     labels = label_frames(teacher_factory(), frames, out / "labels", options.progress)

@@ -15,6 +15,7 @@ import numpy as np
 
 from xnect.bus import keys
 from xnect.bus.zenoh_bus import WorkerBus
+from xnect.pipeline.schedule import ScheduleOptions
 from xnect.pipeline.types import PoseEstimator
 from xnect.settings import Settings
 from xnect.wire import (
@@ -44,6 +45,7 @@ from xnect.worker.stage3 import (
     CameraSpec,
     SessionTracker,
     make_tracker,
+    person_stream,
     resolve_camera,
     stage3_available,
 )
@@ -63,6 +65,11 @@ def default_estimator_loader(settings: Settings) -> Callable[[], PoseEstimator]:
         )  # fmt: skip
 
     return load
+
+
+def proposal_schedule(settings: Settings) -> ScheduleOptions:
+    """When tracked streams run the person proposals (XNECT_PROPOSAL_*)."""
+    return ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
 
 
 @dataclass
@@ -89,9 +96,11 @@ class Services:
         def clip_tracker(camera: CameraSpec, options: SessionOptions) -> SessionTracker:
             return make_tracker(camera, None, options)
 
+        schedule = proposal_schedule(settings)
         runner = ClipRunner(
-            store, clip_tracker, metrics, settings.clip_batch, settings.default_fov_deg
-        )
+            store, clip_tracker, metrics, settings.clip_batch, settings.default_fov_deg,
+            make_stream=lambda options: person_stream(schedule, options),
+        )  # fmt: skip
         loop = InferenceLoop(
             registry, load_estimator, metrics, settings.max_batch, runner,
             batch_window_s=settings.batch_window_ms / 1e3,
@@ -117,7 +126,8 @@ class Services:
         self.limits.check_size(cam.width, cam.height)
         camera = resolve_camera(cam, self.settings.default_fov_deg)
         tracker = make_tracker(camera, body.ground_plane, body.options)
-        session = self.registry.create(camera, body.ground_plane, body.options, tracker)
+        stream = person_stream(proposal_schedule(self.settings), body.options)
+        session = self.registry.create(camera, body.ground_plane, body.options, tracker, stream)
         if self.bus is not None:
             bus = self.bus
             bus.open_session(session.id)

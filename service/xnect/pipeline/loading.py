@@ -1,10 +1,17 @@
-"""Choosing the Stage I/II model family: ``--models default`` or ``--models DIR``."""
+"""Choosing and loading the Stage I/II model family: ``--models default`` or ``--models DIR``.
+
+The one place where the runtime reaches into ``xnect_models`` (model build and cache).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from xnect.pipeline.types import PoseEstimator
+
+if TYPE_CHECKING:
+    from xnect.pipeline.perframe import DefaultEstimator, EstimatorOptions
 
 
 class ModelsError(ValueError):
@@ -18,13 +25,13 @@ def load_estimator(
     providers: str | None = None,
     precision: str = "fp32",
 ) -> PoseEstimator:
-    """``"default"``: MoveNet MultiPose + BlazePose (built into the cache on first use); a
+    """``"default"``: person proposals + BlazePose (built into the cache on first use); a
     folder written by ``xnect train distill``: the paper's own networks (XNect native).
     providers: e.g. ``"trt,cuda,cpu"`` (`xnect.pipeline.accel.parse_providers`); precision:
     ``fp32`` or ``fp16`` (default models only)."""
     if models == "default":
         from xnect.pipeline.accel import parse_providers
-        from xnect.pipeline.perframe import EstimatorOptions, load_default_estimator
+        from xnect.pipeline.perframe import EstimatorOptions
 
         opts = EstimatorOptions(
             threads=threads, providers=parse_providers(providers), precision=precision
@@ -39,3 +46,26 @@ def load_estimator(
             f"(with native.json), got {models!r}"
         )
     return load_native_estimator(path, NativeOptions(threads=threads))
+
+
+def load_default_estimator(
+    cache_dir: Path | str | None = None, options: EstimatorOptions | None = None
+) -> DefaultEstimator:
+    """Build the models on first use (fetch/convert/verify/cache), then load them."""
+    from xnect_models.build import ensure_models
+
+    from xnect.pipeline.blazepose import BlazePoseLandmarker
+    from xnect.pipeline.movenet import MoveNetMultiPose
+    from xnect.pipeline.perframe import DefaultEstimator, EstimatorOptions, make_session
+    from xnect.pipeline.proposals import PersonProposer
+
+    opts = options or EstimatorOptions()
+    names = ["movenet_multipose", f"blazepose_{opts.landmarks}"]
+    paths = ensure_models(Path(cache_dir) if cache_dir else None, names=names)
+    if opts.precision == "fp16":
+        from xnect_models.fp16 import ensure_fp16
+
+        paths = {name: ensure_fp16(path) for name, path in paths.items()}
+    detector = MoveNetMultiPose(make_session(paths["movenet_multipose"], opts))
+    landmarker = BlazePoseLandmarker(make_session(paths[f"blazepose_{opts.landmarks}"], opts))
+    return DefaultEstimator(PersonProposer(detector, opts.proposals), landmarker, opts)

@@ -25,6 +25,7 @@ from xnect.pipeline.association import (
     cell_to_px,
     stage2_input,
 )
+from xnect.pipeline.schedule import ProposalPlan
 from xnect.pipeline.types import FramePoses, StageClock, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
 
@@ -140,9 +141,11 @@ class NativeEstimator:
         frames: Sequence[np.ndarray],
         timings: StageTimings | None = None,
         priors: Sequence[np.ndarray | None] | None = None,
+        plans: Sequence[ProposalPlan] | None = None,
     ) -> list[FramePoses]:
         """frames: BGR uint8 (H, W, 3) of any sizes. One FramePoses per frame. priors (the
-        previous frame's regions) are not needed: Stage I sees every person in one pass."""
+        previous frame's regions) and plans are not needed: Stage I sees every person in one
+        pass on every frame."""
         for i, f in enumerate(frames):
             if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
                 raise ValueError(

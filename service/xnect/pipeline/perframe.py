@@ -1,7 +1,10 @@
-"""The default per-frame pipeline (Stage I/II): MoveNet MultiPose + batched BlazePose GHUM.
+"""The default per-frame pipeline (Stage I/II): person proposals + batched BlazePose GHUM.
 
-1. MoveNet MultiPose over each whole frame: all people in one pass, COCO-17 keypoints.
-2. A BlazePose region (centre, scale, in-plane rotation) per person from those keypoints.
+1. Person proposals (``proposals.py``): MoveNet MultiPose on the whole frame and on
+   native-scale tiles, merged; which passes run is the frame's ``ProposalPlan`` (all of them
+   for a photo; for a tracked stream mostly none: its people are followed from their regions).
+2. A BlazePose region (centre, scale, in-plane rotation) per proposal, merged with the regions
+   the stream's people had in the previous frame.
 3. All crops of all frames through BlazePose landmarks in one batched ONNX call.
 4. Landmarks mapped back to image pixels and onto the project's skeleton.
 """
@@ -9,7 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
 
@@ -32,7 +35,9 @@ from xnect.pipeline.blazepose import (
     rois_from_keypoints,
     rois_from_landmarks,
 )
-from xnect.pipeline.movenet import MoveNetMultiPose
+from xnect.pipeline.movenet import MoveNetPeople
+from xnect.pipeline.proposals import PersonProposer, ProposalOptions
+from xnect.pipeline.schedule import FULL, ProposalPlan
 from xnect.pipeline.types import FramePoses, StageClock, StageTimings
 
 LANDMARK_VARIANTS = ("lite", "full", "heavy")
@@ -40,18 +45,17 @@ LANDMARK_VARIANTS = ("lite", "full", "heavy")
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    """landmarks: BlazePose variant; min_person_score: MoveNet person threshold in [0, 1];
+    """landmarks: BlazePose variant; proposals: the proposal stage's tiling and thresholds;
     min_pose_flag: BlazePose 'person present' threshold; max_people: most people per frame
-    (MoveNet proposes up to 6, the previous frame's regions add the rest); same_person: two
-    regions closer than this fraction of their size are one person; threads: ONNX Runtime
-    intra-op threads (0 = runtime default); providers: ONNX Runtime execution providers in
-    order of preference."""
+    (a bound on the work, not on what the proposals can find); same_person: two regions
+    closer than this fraction of their size are one person; threads: ONNX Runtime intra-op
+    threads (0 = runtime default); providers: ONNX Runtime execution providers in order of
+    preference."""
 
     landmarks: str = "full"
-    long_side: int = 256
-    min_person_score: float = 0.2
+    proposals: ProposalOptions = field(default_factory=ProposalOptions)
     min_pose_flag: float = 0.5
-    max_people: int = 12
+    max_people: int = 64
     same_person: float = 0.35
     threads: int = 0
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
@@ -79,15 +83,15 @@ def make_session(path: Path, options: EstimatorOptions) -> ort.InferenceSession:
 
 
 class DefaultEstimator:
-    """MoveNet MultiPose → BlazePose regions → batched BlazePose landmarks → skeleton."""
+    """Person proposals → BlazePose regions → batched BlazePose landmarks → skeleton."""
 
     def __init__(
         self,
-        detector: MoveNetMultiPose,
+        proposer: PersonProposer,
         landmarker: BlazePoseLandmarker,
         options: EstimatorOptions = EstimatorOptions(),
     ) -> None:
-        self.detector = detector
+        self.proposer = proposer
         self.landmarker = landmarker
         self.options = options
 
@@ -96,13 +100,15 @@ class DefaultEstimator:
         frames: Sequence[np.ndarray],
         timings: StageTimings | None = None,
         priors: Sequence[np.ndarray | None] | None = None,
+        plans: Sequence[ProposalPlan] | None = None,
     ) -> list[FramePoses]:
         """frames: BGR uint8 (H, W, 3) of any sizes. One FramePoses per frame.
 
         priors: per frame, None or the previous frame's ``FramePoses.regions`` of the same
-        stream. Those regions are landmarked too, so a person the detector misses in this
-        frame (small, occluded, a crowd of more than 6) stays found while BlazePose still sees
-        a person there; detections that coincide with a prior region are merged into it.
+        stream. Those regions are landmarked too, so a person the proposals miss in this
+        frame (or that this frame's plan does not look for) stays found while BlazePose still
+        sees a person there; proposals that coincide with a prior region are merged into it.
+        plans: per frame, which proposal passes run (default: all, as for a photo).
         """
         for i, f in enumerate(frames):
             if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
@@ -111,8 +117,15 @@ class DefaultEstimator:
                 )
         if priors is not None and len(priors) != len(frames):
             raise ValueError(f"priors: expected {len(frames)} entries, got {len(priors)}")
+        if plans is not None and len(plans) != len(frames):
+            raise ValueError(f"plans: expected {len(frames)} entries, got {len(plans)}")
         t = StageClock(timings)
-        people = self.detector.detect_batch(frames)  # one call per input size if batched
+        people = [
+            self.proposer.propose(f, plan, prior) if plan.looks else MoveNetPeople.empty()
+            for f, plan, prior in zip(
+                frames, plans or [FULL] * len(frames), priors or [None] * len(frames), strict=True
+            )
+        ]
         t.lap("stage1_detect")
         rois, scores = [], []
         for i, (p, f) in enumerate(zip(people, frames, strict=True)):
@@ -214,24 +227,3 @@ def distinct_people(regions: np.ndarray, scores: np.ndarray, same_person: float)
                 if d < same_person * max(regions[i, 2], regions[j, 2]):
                     keep[j] = False
     return keep
-
-
-def load_default_estimator(
-    cache_dir: Path | str | None = None, options: EstimatorOptions = EstimatorOptions()
-) -> DefaultEstimator:
-    """Build the models on first use (fetch/convert/verify/cache), then load them."""
-    from xnect_models.build import ensure_models
-
-    names = ["movenet_multipose", f"blazepose_{options.landmarks}"]
-    paths = ensure_models(Path(cache_dir) if cache_dir else None, names=names)
-    if options.precision == "fp16":
-        from xnect_models.fp16 import ensure_fp16
-
-        paths = {name: ensure_fp16(path) for name, path in paths.items()}
-    detector = MoveNetMultiPose(
-        make_session(paths["movenet_multipose"], options),
-        long_side=options.long_side,
-        min_person_score=options.min_person_score,
-    )
-    landmarker = BlazePoseLandmarker(make_session(paths[f"blazepose_{options.landmarks}"], options))
-    return DefaultEstimator(detector, landmarker, options)

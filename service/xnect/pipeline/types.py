@@ -5,11 +5,14 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from xnect.skeleton import NUM_JOINTS
+
+if TYPE_CHECKING:
+    from xnect.pipeline.schedule import ProposalPlan
 
 
 @dataclass(frozen=True)
@@ -104,9 +107,11 @@ class PoseEstimator(Protocol):
         frames: Sequence[np.ndarray],
         timings: StageTimings | None = None,
         priors: Sequence[np.ndarray | None] | None = None,
+        plans: Sequence[ProposalPlan] | None = None,
     ) -> list[FramePoses]:
         """frames: BGR uint8 images (H, W, 3), any size. Returns one FramePoses per frame.
 
         priors: per frame, None or the previous frame's ``FramePoses.regions`` of the same
-        stream; an estimator may ignore them."""
+        stream; plans: per frame, which person-proposal passes to run (default: all; see
+        ``xnect.pipeline.proposals.PersonStream``). An estimator may ignore both."""
         ...

@@ -20,13 +20,14 @@ import threading
 import time
 import zipfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import cv2
 import numpy as np
 
+from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import PoseEstimator, StageTimings
 from xnect.wire import CameraIn, ClipState, FrameResult, SessionOptions
 from xnect.worker.metrics import Metrics
@@ -304,7 +305,7 @@ class _Run:
     index: int = 0
     last_report: float = 0.0
     last_ts: int = -1
-    regions: np.ndarray | None = None  # the previous frame's person regions
+    stream: PersonStream = field(default_factory=PersonStream)  # its people, the schedule
 
 
 class ClipRunner:
@@ -317,9 +318,12 @@ class ClipRunner:
         metrics: Metrics | None,
         batch: int,
         default_fov_deg: float,
+        make_stream: Callable[[SessionOptions], PersonStream] | None = None,
     ) -> None:
+        """make_stream: the Stage I/II stream state of a clip (default: the default schedule)."""
         self.store = store
         self.make_tracker = make_tracker
+        self.make_stream = make_stream or (lambda _options: PersonStream())
         self.metrics = metrics
         self.batch = batch
         self.default_fov_deg = default_fov_deg
@@ -381,6 +385,7 @@ class ClipRunner:
         log.info("clip started", extra={"clip": row.id, "attempt": row.attempts + 1})
         return _Run(
             row=row, cap=cap, tracker=self.make_tracker(camera, options), out=out,
+            stream=self.make_stream(options),
             width=row.width or 0, height=row.height or 0, fps=row.video_fps or 30.0,
             started=time.monotonic(), history=[], ids=set(),
         )  # fmt: skip
@@ -409,8 +414,9 @@ class ClipRunner:
         # people were (so they are run one after another, not as one batch)
         poses = []
         for _, image in frames:
-            (p,) = estimator.estimate([image], timings, priors=[run.regions])
-            run.regions = p.regions
+            prior, plan = run.stream.next()
+            (p,) = estimator.estimate([image], timings, [prior], [plan])
+            run.stream.update(p)
             poses.append(p)
         if self.metrics is not None:
             self.metrics.batch_frames.labels("clip").observe(len(frames))

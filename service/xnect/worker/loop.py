@@ -143,10 +143,9 @@ class InferenceLoop:
     ) -> None:
         t0 = time.monotonic()
         timings = StageTimings()
+        priors, plans = zip(*(s.stream.next() for s, _ in batch), strict=True)
         try:
-            poses = estimator.estimate(
-                [f.image for _, f in batch], timings, priors=[s.regions for s, _ in batch]
-            )
+            poses = estimator.estimate([f.image for _, f in batch], timings, priors, plans)
         except Exception as exc:
             log.exception("estimate failed on a batch of %d", len(batch))
             for session, frame in batch:
@@ -155,7 +154,7 @@ class InferenceLoop:
             return
         t1 = time.monotonic()
         for (session, frame), frame_poses in zip(batch, poses, strict=True):
-            session.regions = frame_poses.regions  # where to look for its people next frame
+            session.stream.update(frame_poses)  # where to look for its people next frame
             if session.closed:
                 frame.fail(FrameNotProcessedError("session_closed", f"session {session.id} closed"))
                 continue

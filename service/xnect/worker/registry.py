@@ -22,6 +22,7 @@ from functools import cached_property
 import msgpack
 import numpy as np
 
+from xnect.pipeline.schedule import PersonStream
 from xnect.wire import FrameResult, GroundPlane, SessionOptions, StreamError
 from xnect.worker.metrics import Metrics
 from xnect.worker.stage3 import CameraSpec, SessionTracker
@@ -112,6 +113,7 @@ class LiveSession:
         options: SessionOptions,
         tracker: SessionTracker,
         queue_len: int,
+        stream: PersonStream | None = None,
     ) -> None:
         self.id = session_id
         self.token = token
@@ -119,8 +121,8 @@ class LiveSession:
         self.ground_plane = ground_plane
         self.options = options
         self.tracker = tracker
-        # the previous frame's person regions (FramePoses.regions), inference thread only
-        self.regions: np.ndarray | None = None
+        # where its people are and when to look for new ones; inference thread only
+        self.stream = stream or PersonStream()
         self.pending: deque[PendingFrame] = deque()
         self.queue_len = queue_len
         self.created_us = now_us()
@@ -199,6 +201,7 @@ class SessionRegistry:
         ground_plane: GroundPlane | None,
         options: SessionOptions,
         tracker: SessionTracker,
+        stream: PersonStream | None = None,
     ) -> LiveSession:
         with self._cond:
             if len(self._sessions) >= self.max_sessions:
@@ -208,7 +211,7 @@ class SessionRegistry:
             sid = secrets.token_hex(8)
             session = LiveSession(
                 sid, secrets.token_urlsafe(24), camera, ground_plane, options, tracker,
-                self.queue_len,
+                self.queue_len, stream,
             )  # fmt: skip
             self._sessions[sid] = session
         log.info("session created", extra={"session": sid, "tracker": tracker.kind})

@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from xnect.pipeline.schedule import PersonStream, ScheduleOptions
 from xnect.pipeline.types import FramePoses
 from xnect.wire import (
     CameraIn,
@@ -157,6 +158,22 @@ def stage3_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonStream:
+    """The Stage I/II stream state of one session or clip: the worker's proposal schedule
+    with the session's overrides; a session without Stage III runs every proposal pass on
+    every frame (per-frame use)."""
+    if not options.tracking:
+        return PersonStream(ScheduleOptions(whole_every=1, sweep_frames=1))
+    whole = options.proposal_whole_every
+    sweep = options.proposal_sweep_frames
+    return PersonStream(
+        ScheduleOptions(
+            whole_every=defaults.whole_every if whole is None else whole,
+            sweep_frames=defaults.sweep_frames if sweep is None else sweep,
+        )
+    )
 
 
 def make_tracker(

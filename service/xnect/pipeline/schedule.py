@@ -1,0 +1,109 @@
+"""When the proposal stage runs: per-frame plans and the per-stream state that chooses them.
+
+Kept apart from the models (no ONNX Runtime here) so the worker's session state can hold it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xnect.pipeline.types import FramePoses
+
+
+@dataclass(frozen=True)
+class ProposalPlan:
+    """Which proposal passes one frame runs. whole: the whole-frame pass; tiles: the tiles t of
+    ``tile_grid`` with t mod tile_period = tile_phase (tile_period 1: every tile; 0: none).
+    ``FULL`` runs everything (a photo, a stream's first frame)."""
+
+    whole: bool
+    tile_phase: int = 0
+    tile_period: int = 1
+
+    def __post_init__(self) -> None:
+        if self.tile_period < 0 or not 0 <= self.tile_phase < max(self.tile_period, 1):
+            raise ValueError(
+                f"tile_phase, tile_period: expected 0 <= phase < period, got "
+                f"{self.tile_phase}, {self.tile_period}"
+            )
+
+    @property
+    def looks(self) -> bool:
+        """Whether the plan runs any pass at all."""
+        return self.whole or self.tile_period > 0
+
+    def tiles(self, count: int) -> range:
+        """Indices of the tiles this plan runs out of ``count``."""
+        if self.tile_period == 0:
+            return range(0)
+        return range(self.tile_phase, count, self.tile_period)
+
+
+FULL = ProposalPlan(whole=True)
+
+
+@dataclass(frozen=True)
+class ScheduleOptions:
+    """When a stream runs the proposal stage (MediaPipe's and RTMPose's practice: follow the
+    known people with the landmark model every frame, look for new ones only now and then).
+
+    The rule: the stream's first frame runs every pass (whole frame + all tiles); after that
+    every frame follows its people from their previous regions, and
+    - the whole-frame pass runs every ``whole_every`` frames (3: a person who walks in is
+      found within 3 frames), on every frame while nobody is followed, and on the frame after
+      someone was lost;
+    - the native-scale tiles (small people) run as a sweep over ``sweep_frames`` frames: frame
+      i runs the tiles t with t mod sweep_frames = i mod sweep_frames, so every part of the
+      frame is looked at natively once per sweep (0: no sweep).
+    """
+
+    whole_every: int = 3
+    sweep_frames: int = 15
+
+    def __post_init__(self) -> None:
+        if self.whole_every < 1:
+            raise ValueError(f"whole_every: expected ≥ 1, got {self.whole_every}")
+        if self.sweep_frames < 0:
+            raise ValueError(f"sweep_frames: expected ≥ 0, got {self.sweep_frames}")
+
+
+class PersonStream:
+    """Per-stream Stage I/II state: where the stream's people are (their regions for the next
+    frame) and when the proposal stage runs, by the rule of ``ScheduleOptions``.
+
+    Use: ``priors, plan = stream.next()`` → ``estimate([frame], priors=[priors],
+    plans=[plan])`` → ``stream.update(poses)``. ``follow=False`` (per-frame use: photos,
+    ``--no-track``) runs every proposal pass on every frame and forgets the regions.
+    """
+
+    def __init__(self, options: ScheduleOptions = ScheduleOptions(), follow: bool = True) -> None:
+        self.options = options
+        self.follow = follow
+        self.reset()
+
+    def reset(self) -> None:
+        self.frame = 0
+        self.lost = False
+        self.regions: np.ndarray | None = None
+
+    def next(self) -> tuple[np.ndarray | None, ProposalPlan]:
+        """This frame's prior regions ((Q, 4) or None) and proposal plan."""
+        o, i = self.options, self.frame
+        self.frame += 1
+        if not self.follow or i == 0:
+            return (self.regions if self.follow else None), FULL
+        nobody = self.regions is None or len(self.regions) == 0
+        whole = nobody or self.lost or i % o.whole_every == 0
+        if o.sweep_frames == 0:
+            return self.regions, ProposalPlan(whole=whole, tile_period=0)
+        plan = ProposalPlan(whole=whole, tile_phase=i % o.sweep_frames, tile_period=o.sweep_frames)
+        return self.regions, plan
+
+    def update(self, poses: FramePoses) -> None:
+        """Record this frame's people: their next-frame regions, and whether fewer people
+        remain than were followed into the frame (someone lost: look again next frame)."""
+        followed = 0 if self.regions is None else len(self.regions)
+        self.lost = len(poses) < followed
+        self.regions = poses.regions if self.follow else None
