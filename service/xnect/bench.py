@@ -34,6 +34,7 @@ import numpy as np
 
 from xnect.media import read_image
 from xnect.pipeline.types import PoseEstimator, StageTimings
+from xnect.settings import DEFAULT_FOV_DEG
 
 OPENCV_SAMPLES = Path("/usr/share/doc/opencv-doc/examples/data")
 
@@ -473,9 +474,67 @@ def run_mediapipe(
     return result
 
 
+def panned_person_frames(
+    data: Path, count: int = 300, size: tuple[int, int] = (640, 480)
+) -> list[np.ndarray]:
+    """A real person (the first Human3.6M frame) seen by a camera that pans and zooms
+    smoothly: ``count`` frames of ``size`` px, the same frames for every system."""
+    ann = json.loads((data / "h36m" / "annotations.json").read_text())
+    image = read_image(data / "h36m" / ann["frames"][0]["image"])
+    h, w = image.shape[:2]
+    out_w, out_h = size
+    frames = []
+    for i in range(count):
+        t = i / count
+        zoom = 1.0 + 0.3 * np.sin(2 * np.pi * t)
+        cw = w / zoom * 0.8
+        ch = cw * out_h / out_w
+        cx = w / 2 + (w - cw) / 2 * 0.8 * np.sin(3 * np.pi * t)
+        cy = h / 2 + (h - ch) / 2 * 0.5 * np.cos(2 * np.pi * t)
+        src = np.array([[cx - cw / 2, cy - ch / 2], [cx + cw / 2, cy - ch / 2],
+                        [cx - cw / 2, cy + ch / 2]], np.float32)  # fmt: skip
+        dst = np.array([[0, 0], [out_w, 0], [0, out_h]], np.float32)
+        m = cv2.getAffineTransform(src, dst)
+        frames.append(cv2.warpAffine(image, m, size, flags=cv2.INTER_LINEAR))
+    return frames
+
+
+def time_tracked(
+    estimator: PoseEstimator, frames: list[np.ndarray], fps: float = 30.0
+) -> dict[str, Any]:
+    """Stage I–III over consecutive frames as `xnect process` runs a video: the default
+    proposal schedule and the worker's Stage III tracker. Per-frame ms and frames with a
+    person."""
+    from xnect.pipeline.schedule import PersonStream
+    from xnect.process import stage3_tracker
+
+    h, w = frames[0].shape[:2]
+    stream = PersonStream()
+    tracker = stage3_tracker(None, (w, h), DEFAULT_FOV_DEG)
+    ms, found, people = [], 0, []
+    for i, f in enumerate(frames):
+        t0 = time.perf_counter()
+        prior, plan = stream.next()
+        (poses,) = estimator.estimate([f], priors=[prior], plans=[plan])
+        stream.update(poses)
+        result, _ = tracker.update(f, poses, round(i * 1e6 / fps))
+        ms.append((time.perf_counter() - t0) * 1e3)
+        found += len(result) > 0
+        people.append(len(result))
+    return {
+        "frames": len(ms),
+        "person_found": found,
+        "people_mean": round(float(np.mean(people)), 2),
+        "total_ms": percentiles(ms),
+        "fps": round(1e3 / float(np.mean(ms)), 2),
+    }
+
+
 def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
-    """Ours and MediaPipe's on the same single-person 640×480 frames: ours, MediaPipe, ours
-    again (so a change of load on the machine hits both), frame rates as a ratio."""
+    """xnect (Stage I–III, as `xnect process` runs a video) and MediaPipe's own BlazePose-full
+    pipeline on the same 640×480 frames of a real person panned and zoomed smoothly: ours,
+    MediaPipe, ours again (a change of load hits both). The ratio counts only when MediaPipe
+    kept the person in ≥ 95 % of the frames (it must do the same work)."""
     data = shared_data_dir()
     if data is None:
         raise SystemExit("xnect bench mediapipe: ../shared/data not found")
@@ -484,17 +543,19 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
 
         estimator = load_default_estimator(_cache(args), estimator_options(args))
     python = bench_venv_python(_cache(args))
-    frames = single_person_frames(data)
-    repeats = max(1, args.frames // len(frames))
-    ours_a = time_scenes(estimator, frames, repeats)
-    theirs = run_mediapipe(python, frames, repeats)
-    ours_b = time_scenes(estimator, frames, repeats)
+    frames = panned_person_frames(data, max(args.frames, 30))
+    time_tracked(estimator, frames[:5])  # warm-up
+    ours_a = time_tracked(estimator, frames)
+    theirs = run_mediapipe(python, frames, 1)
+    ours_b = time_tracked(estimator, frames)
     ours_ms = (ours_a["total_ms"]["mean"] + ours_b["total_ms"]["mean"]) / 2
     ours_fps = round(1e3 / ours_ms, 2)
+    same_work = theirs["person_found"] >= 0.95 * theirs["frames"]
     return {
         "benchmark": "mediapipe",
-        "frames": len(frames) * repeats,
+        "frames": len(frames),
         "size": [640, 480],
+        "work": "Stage I-III per frame (proposal schedule, landmarks, tracking) vs MediaPipe",
         "xnect": {
             "fps": ours_fps,
             "first_pass": ours_a,
@@ -502,9 +563,64 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
             "providers": _providers_in_use(estimator),
         },
         "mediapipe": theirs,
-        "ratio_fps_xnect_vs_mediapipe": round(ours_fps / theirs["fps"], 3),
+        "mediapipe_kept_the_person": same_work,
+        "ratio_fps_xnect_vs_mediapipe": round(ours_fps / theirs["fps"], 3) if same_work else None,
         "peak_rss_mb": peak_rss_mb(),
     }
+
+
+def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
+    """Recall (OKS ≥ 0.5) and ms per photo against person count and height, on 1280×720
+    scenes of real people from ``shared/tools/crowd_scene.py`` (every proposal pass), and
+    tracked frames per second on the same scenes as a still video (the proposal schedule)."""
+    import tempfile
+
+    from xnect.evaluation import match_greedy, oks
+    from xnect.skeleton import COCO_INDEX
+
+    data = shared_data_dir()
+    if data is None:
+        raise SystemExit("xnect bench crowd: ../shared/data not found")
+    tool = data.parent / "tools" / "crowd_scene.py"
+    if estimator is None:
+        from xnect.pipeline.loading import load_default_estimator
+
+        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    levels = [(12, 90), (12, 60), (24, 120), (6, 150), (12, 250)]
+    rows = []
+    for people, height in levels:
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run(
+                [sys.executable, str(tool), tmp, "--people", str(people), "--height",
+                 str(height), "--size", "1280x720", "--scenes", "3"],
+                check=True, capture_output=True,
+            )  # fmt: skip
+            ann = json.loads((Path(tmp) / "annotations.json").read_text())
+            matched = wanted = false = 0
+            ms = []
+            stills = []
+            for image in ann["images"]:
+                frame = read_image(Path(tmp) / image["file_name"])
+                stills.append(frame)
+                t0 = time.perf_counter()
+                (poses,) = estimator.estimate([frame])
+                ms.append((time.perf_counter() - t0) * 1e3)
+                anns = [a for a in ann["annotations"] if a["image_id"] == image["id"]]
+                gt = np.array([a["keypoints"] for a in anns], float).reshape(-1, 17, 3)
+                areas = np.array([a["area"] for a in anns], float)
+                m = match_greedy(oks(poses.joints_2d[:, COCO_INDEX], gt, areas), 0.5)
+                matched += len(m.pairs)
+                wanted += len(gt)
+                false += len(poses) - len(m.pairs)
+            tracked = time_tracked(estimator, [stills[0]] * max(args.frames, 30))
+        rows.append({
+            "people": people, "height_px": height, "scenes": len(ann["images"]),
+            "recall_oks50": round(matched / wanted, 3),
+            "false_per_scene": round(false / len(ann["images"]), 2),
+            "photo_ms": percentiles(ms), "tracked_fps": tracked["fps"],
+            "tracked_people_mean": tracked["people_mean"],
+        })  # fmt: skip
+    return {"benchmark": "crowd", "size": [1280, 720], "levels": rows, "peak_rss_mb": peak_rss_mb()}
 
 
 # --- sessions through the real server --------------------------------------------------------
@@ -762,6 +878,7 @@ BENCHES = {
     "native_people": _native("bench_people"),
     "people": bench_people,
     "mediapipe": bench_mediapipe,
+    "crowd": bench_crowd,
     "sessions": bench_sessions,
     "stage3": bench_stage3,
     "all": bench_all,

@@ -67,12 +67,22 @@ def test_pipeline_bench_still_works(model_cache: Path | None) -> None:
 
 def test_mediapipe_bench_runs_mediapipe_in_its_own_venv(model_cache: Path | None) -> None:
     """Creates <cache>/bench-venv with mediapipe==0.10.14 on first use (from the registry)."""
-    r = bench("mediapipe", "--frames", "8", "--threads", "1", cache=model_cache, timeout=900)
+    r = bench("mediapipe", "--frames", "30", "--threads", "1", cache=model_cache, timeout=900)
     assert r["mediapipe"]["version"] == "0.10.14"
-    assert r["mediapipe"]["frames"] == 8 and r["mediapipe"]["person_found"] >= 1
+    # the same work: both keep the panned and zoomed person in (nearly) every frame
+    assert r["mediapipe"]["frames"] == 30 and r["mediapipe_kept_the_person"] is True
+    assert r["xnect"]["first_pass"]["person_found"] >= 29
     assert r["xnect"]["fps"] > 0 and r["mediapipe"]["fps"] > 0
     ratio = r["xnect"]["fps"] / r["mediapipe"]["fps"]
     assert r["ratio_fps_xnect_vs_mediapipe"] == pytest.approx(ratio, abs=0.01)
+
+
+def test_crowd_bench_reports_recall_against_count_and_height(model_cache: Path | None) -> None:
+    r = bench("crowd", "--frames", "4", cache=model_cache, timeout=900)
+    levels = {(x["people"], x["height_px"]): x for x in r["levels"]}
+    assert set(levels) >= {(12, 90), (12, 60), (24, 120)}
+    assert all(0.0 <= x["recall_oks50"] <= 1.0 and x["tracked_fps"] > 0 for x in levels.values())
+    assert levels[(12, 90)]["recall_oks50"] >= 0.9
 
 
 def test_unknown_benchmark_is_refused() -> None:

@@ -72,6 +72,45 @@ def test_folder_to_file(model_cache: Path | None, shared_data: Path, tmp_path: P
     assert [json.loads(x)["frame"] for x in lines] == [0, 1, 2, 3]
 
 
+def test_folder_of_photos_keeps_each_photo_its_size_name_and_people(
+    model_cache: Path | None, shared_data: Path, tmp_path: Path
+) -> None:
+    """The four coco photos (different sizes) as a folder: four results, each at its own size
+    with its file name and the people the photo gives alone (not tracked as one video)."""
+    photos = sorted((shared_data / "coco").glob("*.jpg"))
+    proc = run_xnect("process", str(shared_data / "coco"), model_cache=model_cache)
+    assert proc.returncode == 0, proc.stderr
+    results = [json.loads(x) for x in proc.stdout.splitlines()]
+    assert [r["source"] for r in results] == [p.name for p in photos]
+    for r, photo in zip(results, photos, strict=True):
+        h, w = cv2.imread(str(photo)).shape[:2]
+        assert (r["width"], r["height"]) == (w, h)
+        alone = run_xnect("process", str(photo), model_cache=model_cache)
+        assert alone.returncode == 0, alone.stderr
+        assert len(r["people"]) == len(json.loads(alone.stdout)["people"]), photo.name
+    assert sum(len(r["people"]) for r in results) >= 11
+
+
+def test_folder_of_same_size_frames_stays_a_video(
+    model_cache: Path | None, vtest_avi: Path, tmp_path: Path
+) -> None:
+    cap = cv2.VideoCapture(str(vtest_avi))
+    for i in range(3):
+        ok, image = cap.read()
+        assert ok
+        cv2.imwrite(str(tmp_path / f"frame_{i:03d}.png"), image)
+    cap.release()
+    proc = run_xnect("process", str(tmp_path), model_cache=model_cache)
+    assert proc.returncode == 0, proc.stderr
+    results = [json.loads(x) for x in proc.stdout.splitlines()]
+    assert len(results) == 3 and all("source" not in r for r in results)
+    assert all(isinstance(p["id"], int) for r in results for p in r["people"])  # tracked
+    photos = run_xnect("process", str(tmp_path), "--photos", model_cache=model_cache)
+    assert [json.loads(x)["source"] for x in photos.stdout.splitlines()] == [
+        f"frame_{i:03d}.png" for i in range(3)
+    ]
+
+
 def test_video_with_several_people(
     model_cache: Path | None, vtest_avi: Path, tmp_path: Path
 ) -> None:

@@ -1,0 +1,177 @@
+"""The proposal stage: tiles, merging across passes, the per-stream schedule, crowd recall and
+a person who walks into a tracked video."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from xnect.evaluation import match_greedy, oks
+from xnect.pipeline.movenet import MoveNetPeople
+from xnect.pipeline.proposals import ProposalOptions, covered, merge_people, tile_grid
+from xnect.pipeline.schedule import FULL, PersonStream, ProposalPlan, ScheduleOptions
+from xnect.skeleton import COCO_INDEX
+
+CROWD_SCENE = Path(__file__).resolve().parents[2] / ".." / "shared" / "tools" / "crowd_scene.py"
+
+
+@pytest.mark.parametrize(
+    ("size", "count"), [((1280, 720), 28), ((640, 480), 9), ((320, 240), 0), ((200, 900), 5)]
+)
+def test_tile_grid_covers_the_frame_with_overlap(size: tuple[int, int], count: int) -> None:
+    w, h = size
+    opts = ProposalOptions()
+    grid = tile_grid(w, h, opts)
+    assert grid.shape == (count, 4)
+    if count:
+        assert grid[:, 0].min() == 0 and grid[:, 1].min() == 0
+        assert grid[:, 2].max() == w and grid[:, 3].max() == h
+        assert np.all(grid[:, 2] - grid[:, 0] <= opts.tile)
+        xs = np.unique(grid[:, 0])
+        if len(xs) > 1:  # neighbours share at least the overlap
+            assert np.all(np.diff(xs) <= opts.tile * (1 - opts.overlap) + 1)
+
+
+def _people(boxes: list[tuple[float, float, float, float]], seen: list[int]) -> MoveNetPeople:
+    p = len(boxes)
+    kp = np.zeros((p, 17, 2), np.float32)
+    sc = np.zeros((p, 17), np.float32)
+    for i, ((x0, y0, x1, y1), n) in enumerate(zip(boxes, seen, strict=True)):
+        t = np.linspace(0, 1, 17)
+        kp[i] = np.stack([x0 + (x1 - x0) * t, y0 + (y1 - y0) * t], -1)
+        sc[i, :n] = 0.9
+        sc[i, 0], sc[i, 16] = 0.9, 0.9  # the box corners are seen
+    return MoveNetPeople(kp, sc, np.array(boxes, np.float32), np.full(p, 0.5, np.float32))
+
+
+def test_merge_keeps_the_more_complete_of_two_views_of_one_person() -> None:
+    tile = _people([(100, 100, 140, 160)], [6])  # cut by a tile border: part of the body
+    whole = _people([(100, 100, 140, 220), (400, 100, 440, 220)], [17, 17])
+    merged = merge_people([tile, whole], same=0.5)
+    assert len(merged) == 2
+    np.testing.assert_allclose(merged.boxes[:, 3], [220, 220])
+    assert len(merge_people([], 0.5)) == 0
+
+
+def test_covered_tiles() -> None:
+    tiles = np.array([[0, 0, 256, 256], [192, 0, 448, 256]])
+    regions = np.array([[128.0, 128.0, 300.0, 0.0]])
+    assert covered(tiles, regions).tolist() == [True, False]
+
+
+def test_schedule_rule() -> None:
+    """First frame: every pass; then whole frame every 3 frames (every frame while nobody is
+    followed, and after someone was lost); tiles as a sweep; per-frame use: everything."""
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=5))
+    one = np.array([[10.0, 10.0, 50.0, 0.0]])
+
+    def poses(n: int) -> Any:
+        return type("P", (), {"regions": np.repeat(one, n, 0), "__len__": lambda self: n})()
+
+    prior, plan = stream.next()
+    assert prior is None and plan == FULL
+    stream.update(poses(1))
+    plans = []
+    for _ in range(6):
+        prior, plan = stream.next()
+        assert prior is not None and len(prior) == 1
+        plans.append(plan)
+        stream.update(poses(1))
+    assert [p.whole for p in plans] == [False, False, True, False, False, True]
+    assert [p.tile_phase for p in plans] == [1, 2, 3, 4, 0, 1]
+    assert all(p.tile_period == 5 for p in plans)
+    stream.update(poses(0))  # the followed person was lost
+    assert stream.next()[1].whole  # look again at once
+    stream.update(poses(0))
+    assert stream.next()[1].whole  # nobody followed: every frame
+    per_frame = PersonStream(ScheduleOptions(1, 1), follow=False)
+    for _ in range(3):
+        prior, plan = per_frame.next()
+        assert prior is None and plan.whole and list(plan.tiles(4)) == [0, 1, 2, 3]
+        per_frame.update(poses(1))
+    assert list(ProposalPlan(whole=False, tile_period=0).tiles(9)) == []
+
+
+def _recall(estimator: Any, folder: Path) -> tuple[int, int, int]:
+    ann = json.loads((folder / "annotations.json").read_text())
+    matched = wanted = false = 0
+    for image in ann["images"]:
+        frame = cv2.imread(str(folder / image["file_name"]))
+        (poses,) = estimator.estimate([frame])
+        rows = [a for a in ann["annotations"] if a["image_id"] == image["id"]]
+        gt = np.array([a["keypoints"] for a in rows], float).reshape(-1, 17, 3)
+        areas = np.array([a["area"] for a in rows], float)
+        m = match_greedy(oks(poses.joints_2d[:, COCO_INDEX], gt, areas), 0.5)
+        matched += len(m.pairs)
+        wanted += len(gt)
+        false += len(poses) - len(m.pairs)
+    return matched, wanted, false
+
+
+@pytest.mark.parametrize(
+    ("people", "height", "recall"), [(12, 90, 0.9), (12, 60, 0.75), (24, 120, 0.9)]
+)
+def test_crowds_of_small_people_are_found(
+    estimator: Any, tmp_path: Path, people: int, height: int, recall: float
+) -> None:
+    """crowd_scene.py scenes (real people pasted at a given height) at 1280×720, 2 scenes."""
+    subprocess.run(
+        [sys.executable, str(CROWD_SCENE), str(tmp_path), "--people", str(people), "--height",
+         str(height), "--size", "1280x720", "--scenes", "2"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    matched, wanted, false = _recall(estimator, tmp_path)
+    print(f"{people} people {height} px: {matched}/{wanted} at OKS>=0.5, {false} false")
+    assert matched / wanted >= recall
+    assert false <= 2  # at most 1 false person per scene
+
+
+def _paste(canvas: np.ndarray, person: np.ndarray, x: int, y: int) -> None:
+    h, w = person.shape[:2]
+    x0, x1 = max(x, 0), min(x + w, canvas.shape[1])
+    if x1 > x0:
+        canvas[y : y + h, x0:x1] = person[:, x0 - x : x1 - x]
+
+
+def test_a_person_who_walks_in_is_found_within_3_frames(
+    estimator: Any, shared_data: Path
+) -> None:
+    """A tracked 640×480 stream follows one person; a second walks in from the left at 10 px
+    per frame (30 fps: 0.3 m/s at this scale). Once fully inside the frame it is found within
+    3 frames, although the whole-frame proposal runs only every 3rd frame."""
+    ann = json.loads((shared_data / "h36m" / "annotations.json").read_text())
+    crops = []
+    for f in ann["frames"][:2]:
+        image = cv2.imread(str(shared_data / "h36m" / f["image"]))
+        xy = np.asarray(f["joints_2d"], float)
+        lo, hi = xy.min(0) - 60, xy.max(0) + 60
+        crop = image[int(max(lo[1], 0)) : int(hi[1]), int(max(lo[0], 0)) : int(hi[0])]
+        s = 300 / crop.shape[0]
+        crops.append(cv2.resize(crop, (round(crop.shape[1] * s), 300)))
+    stay, walker = crops
+    stream = PersonStream()
+    entered = found = None
+    for i in range(60):
+        frame = np.full((480, 640, 3), 90, np.uint8)
+        _paste(frame, stay, 400, 100)
+        x = -walker.shape[1] + 10 * i
+        _paste(frame, walker, x, 120)
+        prior, plan = stream.next()
+        (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
+        stream.update(poses)
+        if entered is None and x >= 0:
+            entered = i
+        near = np.abs(poses.joints_2d[:, 0, 0] - (x + walker.shape[1] / 2)) < 60
+        if entered is not None and found is None and bool(near.any()) and len(poses) >= 2:
+            found = i
+            break
+    assert entered is not None, "the walker never got inside the frame"
+    assert found is not None, "the walker was never found"
+    print(f"inside the frame at frame {entered}, found at frame {found}")
+    assert found - entered < 3
