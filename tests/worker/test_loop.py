@@ -121,6 +121,27 @@ def test_batch_spans_sessions_round_robin_and_keeps_each_sessions_order() -> Non
     assert c.pending == type(c.pending)()
 
 
+def test_a_session_that_processed_frames_expires_when_idle() -> None:
+    """Issue 12, defect 1: every processed live frame is marked done, so idle expiry (which
+    skips sessions with frames in flight) removes a client that vanished after one frame."""
+    reg = SessionRegistry(max_sessions=2, queue_len=4)
+    s = new_session(reg)
+    loop = InferenceLoop(reg, lambda: RecordingEstimator(), max_batch=8)
+    loop.start()
+    try:
+        wait_for(lambda: loop.ready)
+        got: list[Outgoing] = []
+        s.add_listener(got.append, client=False)  # a publisher, not a reader that keeps it
+        reg.submit(s, PendingFrame(0, 1, image(1)))
+        wait_for(lambda: len(got) == 1)
+        wait_for(lambda: s.in_flight == 0)
+        time.sleep(0.05)
+        assert reg.expire(0.01) == [s.id]
+        assert len(reg) == 0
+    finally:
+        loop.stop()
+
+
 def test_loop_batches_waiting_frames_of_all_sessions_into_one_call_and_isolates_results() -> None:
     gate = threading.Event()
     est = RecordingEstimator(gate=gate)

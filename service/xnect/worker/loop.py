@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from xnect.pipeline.types import PoseEstimator, StageTimings
+from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.wire import FrameResult, StreamError
 from xnect.worker.clips import ClipRunner
 from xnect.worker.metrics import Metrics
@@ -150,39 +150,15 @@ class InferenceLoop:
             log.exception("estimate failed on a batch of %d", len(batch))
             for session, frame in batch:
                 self._fail(session, frame, "inference_failed", f"Stage I/II failed: {exc}")
+                self.registry.done(session)
             self._busy_s += time.monotonic() - t0
             return
         t1 = time.monotonic()
         for (session, frame), frame_poses in zip(batch, poses, strict=True):
-            session.stream.update(frame_poses)  # where to look for its people next frame
-            if session.closed:
-                frame.fail(FrameNotProcessedError("session_closed", f"session {session.id} closed"))
-                continue
             try:
-                people, _ = session.tracker.update(frame.image, frame_poses, frame.timestamp_us)
-            except Exception as exc:
-                log.exception("Stage III failed in session %s", session.id)
-                session.tracker.reset()
-                self._fail(session, frame, "tracking_failed", f"Stage III failed, reset: {exc}")
-                continue
-            h, w = frame.image.shape[:2]
-            result = FrameResult(
-                session_id=session.id,
-                frame=frame.seq,
-                timestamp_us=frame.timestamp_us,
-                received_us=frame.received_us,
-                processed_us=now_us(),
-                width=w,
-                height=h,
-                people=people,
-                dropped=session.frames_dropped,
-            )
-            session.frames_processed += 1
-            if self.metrics is not None:  # counted before anyone can see the result
-                self.metrics.frames_processed.labels(session.id).inc()
-                self.metrics.frame_latency.observe(time.monotonic() - frame.received_mono)
-            frame.resolve(result)
-            session.emit(result)
+                self._finish(session, frame, frame_poses)
+            finally:
+                self.registry.done(session)  # idle expiry counts from here
         t2 = time.monotonic()
         self.batches += 1
         self.frames += len(batch)
@@ -194,3 +170,35 @@ class InferenceLoop:
             m.stage_seconds.labels("stage3").observe(t2 - t1)
             for stage, values in timings.ms.items():
                 m.stage_seconds.labels(stage).observe(sum(values) / 1e3)
+
+    def _finish(self, session: LiveSession, frame: PendingFrame, frame_poses: FramePoses) -> None:
+        """Stage III of one frame of one session, and its result to everyone who waits."""
+        session.stream.update(frame_poses)  # where to look for its people next frame
+        if session.closed:
+            frame.fail(FrameNotProcessedError("session_closed", f"session {session.id} closed"))
+            return
+        try:
+            people, _ = session.tracker.update(frame.image, frame_poses, frame.timestamp_us)
+        except Exception as exc:
+            log.exception("Stage III failed in session %s", session.id)
+            session.tracker.reset()
+            self._fail(session, frame, "tracking_failed", f"Stage III failed, reset: {exc}")
+            return
+        h, w = frame.image.shape[:2]
+        result = FrameResult(
+            session_id=session.id,
+            frame=frame.seq,
+            timestamp_us=frame.timestamp_us,
+            received_us=frame.received_us,
+            processed_us=now_us(),
+            width=w,
+            height=h,
+            people=people,
+            dropped=session.frames_dropped,
+        )
+        session.frames_processed += 1
+        if self.metrics is not None:  # counted before anyone can see the result
+            self.metrics.frames_processed.labels(session.id).inc()
+            self.metrics.frame_latency.observe(time.monotonic() - frame.received_mono)
+        frame.resolve(result)
+        session.emit(result)
