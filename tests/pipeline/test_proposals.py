@@ -84,12 +84,15 @@ def test_schedule_rule() -> None:
         plans.append(plan)
         stream.update(poses(1))
     assert [p.whole for p in plans] == [False, False, True, False, False, True]
+    assert [p.glance for p in plans] == [False, False, True, False, False, True]
     assert [p.tile_phase for p in plans] == [1, 2, 3, 4, 0, 1]
     assert all(p.tile_period == 5 for p in plans)
     stream.update(poses(0))  # the followed person was lost
-    assert stream.next()[1].whole  # look again at once
+    plan = stream.next()[1]
+    assert plan.whole and not plan.glance  # look again at once, at full size
     stream.update(poses(0))
-    assert stream.next()[1].whole  # nobody followed: every frame
+    plan = stream.next()[1]
+    assert plan.whole and not plan.glance  # nobody followed: every frame
     per_frame = PersonStream(ScheduleOptions(1, 1), follow=False)
     for _ in range(3):
         prior, plan = per_frame.next()

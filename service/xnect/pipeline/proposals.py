@@ -37,6 +37,7 @@ class ProposalOptions:
     """tile: tile side in frame pixels (a multiple of 32; also the model input: scale 1);
     overlap: fraction of a tile shared with its neighbour (≥ the height of the smallest people
     the tiles must see whole); whole_side: model input long side for the whole-frame pass;
+    glance_side: the same for a tracked stream's periodic glance for people walking in;
     min_score: MoveNet person score threshold; same: two proposals whose keypoint boxes
     overlap by more than this fraction of the smaller box are one person; tile_min_side:
     frames whose long side is at most this are not tiled (the whole-frame pass sees them at
@@ -45,6 +46,7 @@ class ProposalOptions:
     tile: int = 256
     overlap: float = 0.25
     whole_side: int = 256
+    glance_side: int = 160
     min_score: float = 0.2
     same: float = 0.5
     tile_min_side: int = 320
@@ -54,10 +56,10 @@ class ProposalOptions:
             raise ValueError(f"tile: expected a positive multiple of 32, got {self.tile}")
         if not 0.0 <= self.overlap < 1.0:
             raise ValueError(f"overlap: expected a value in [0, 1), got {self.overlap}")
-        if self.whole_side <= 0 or self.whole_side % 32:
-            raise ValueError(
-                f"whole_side: expected a positive multiple of 32, got {self.whole_side}"
-            )
+        for name in ("whole_side", "glance_side"):
+            side = getattr(self, name)
+            if side <= 0 or side % 32:
+                raise ValueError(f"{name}: expected a positive multiple of 32, got {side}")
         if not 0.0 <= self.min_score <= 1.0:
             raise ValueError(f"min_score: expected a value in [0, 1], got {self.min_score}")
         if not 0.0 < self.same <= 1.0:
@@ -182,7 +184,7 @@ class PersonProposer:
         found: list[MoveNetPeople] = []
         h, w = frame_bgr.shape[:2]
         if plan.whole:
-            found.append(self._detect(frame_bgr, o.whole_side))
+            found.append(self._detect(frame_bgr, o.glance_side if plan.glance else o.whole_side))
         grid = tile_grid(w, h, o)
         chosen = np.asarray(plan.tiles(len(grid)), dtype=np.int64)
         if plan != FULL and followed is not None and len(followed) and len(chosen):

@@ -14,13 +14,16 @@ from xnect.pipeline.types import FramePoses
 
 @dataclass(frozen=True)
 class ProposalPlan:
-    """Which proposal passes one frame runs. whole: the whole-frame pass; tiles: the tiles t of
-    ``tile_grid`` with t mod tile_period = tile_phase (tile_period 1: every tile; 0: none).
-    ``FULL`` runs everything (a photo, a stream's first frame)."""
+    """Which proposal passes one frame runs. whole: the whole-frame pass; glance: run it at
+    the smaller ``ProposalOptions.glance_side`` (a look for people walking in, who are large
+    when they enter); tiles: the tiles t of ``tile_grid`` with t mod tile_period = tile_phase
+    (tile_period 1: every tile; 0: none). ``FULL`` runs everything (a photo, a stream's first
+    frame)."""
 
     whole: bool
     tile_phase: int = 0
     tile_period: int = 1
+    glance: bool = False
 
     def __post_init__(self) -> None:
         if self.tile_period < 0 or not 0 <= self.tile_phase < max(self.tile_period, 1):
@@ -51,8 +54,9 @@ class ScheduleOptions:
 
     The rule: the stream's first frame runs every pass (whole frame + all tiles); after that
     every frame follows its people from their previous regions, and
-    - the whole-frame pass runs every ``whole_every`` frames (3: a person who walks in is
-      found within 3 frames), on every frame while nobody is followed, and on the frame after
+    - a glance over the whole frame (the whole-frame pass at a smaller input) runs every
+      ``whole_every`` frames (3: a person who walks in is found within 3 frames); the full
+      whole-frame pass runs on every frame while nobody is followed and on the frame after
       someone was lost;
     - the native-scale tiles (small people) run as a sweep over ``sweep_frames`` frames: frame
       i runs the tiles t with t mod sweep_frames = i mod sweep_frames, so every part of the
@@ -94,11 +98,15 @@ class PersonStream:
         self.frame += 1
         if not self.follow or i == 0:
             return (self.regions if self.follow else None), FULL
-        nobody = self.regions is None or len(self.regions) == 0
-        whole = nobody or self.lost or i % o.whole_every == 0
-        if o.sweep_frames == 0:
-            return self.regions, ProposalPlan(whole=whole, tile_period=0)
-        plan = ProposalPlan(whole=whole, tile_phase=i % o.sweep_frames, tile_period=o.sweep_frames)
+        search = self.regions is None or len(self.regions) == 0 or self.lost
+        whole = search or i % o.whole_every == 0
+        period = o.sweep_frames
+        plan = ProposalPlan(
+            whole=whole,
+            glance=whole and not search,
+            tile_phase=i % period if period else 0,
+            tile_period=period,
+        )
         return self.regions, plan
 
     def update(self, poses: FramePoses) -> None:
