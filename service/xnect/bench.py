@@ -34,7 +34,6 @@ import numpy as np
 
 from xnect.media import read_image
 from xnect.pipeline.types import PoseEstimator, StageTimings
-from xnect.settings import DEFAULT_FOV_DEG
 
 OPENCV_SAMPLES = Path("/usr/share/doc/opencv-doc/examples/data")
 
@@ -500,18 +499,28 @@ def panned_person_frames(
 
 
 def time_tracked(
-    estimator: PoseEstimator, frames: list[np.ndarray], fps: float = 30.0
+    estimator: PoseEstimator,
+    frames: list[np.ndarray],
+    fps: float = 30.0,
+    truth: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """Stage I–III over consecutive frames as `xnect process` runs a video: the default
-    proposal schedule and the worker's Stage III tracker. Per-frame ms and frames with a
-    person."""
-    from xnect.pipeline.schedule import PersonStream
+    """Stage I–III over consecutive frames as `xnect process` runs a video: its proposal
+    schedule (XNECT_PROPOSAL_*) and the worker's Stage III tracker. Per-frame ms, frames with
+    a person, and with ``truth`` (COCO keypoints (G, 17, 3), areas (G,) of every frame) the
+    frames in which every true person is matched at OKS ≥ 0.5."""
+    from xnect.evaluation import match_greedy, oks
+    from xnect.pipeline.schedule import PersonStream, ScheduleOptions
     from xnect.process import stage3_tracker
+    from xnect.settings import Settings
+    from xnect.skeleton import COCO_INDEX
 
+    settings = Settings.model_validate({})  # XNECT_PROPOSAL_* as `xnect process` reads them
     h, w = frames[0].shape[:2]
-    stream = PersonStream()
-    tracker = stage3_tracker(None, (w, h), DEFAULT_FOV_DEG)
-    ms, found, people = [], 0, []
+    stream = PersonStream(
+        ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
+    )
+    tracker = stage3_tracker(None, (w, h), settings.default_fov_deg)
+    ms, found, people, everyone = [], 0, [], 0
     for i, f in enumerate(frames):
         t0 = time.perf_counter()
         prior, plan = stream.next()
@@ -521,13 +530,19 @@ def time_tracked(
         ms.append((time.perf_counter() - t0) * 1e3)
         found += len(result) > 0
         people.append(len(result))
-    return {
+        if truth is not None and result:
+            kp = np.array([p.joints_2d for p in result], float)[:, COCO_INDEX]
+            everyone += len(match_greedy(oks(kp, *truth), 0.5).pairs) == len(truth[0])
+    out = {
         "frames": len(ms),
         "person_found": found,
         "people_mean": round(float(np.mean(people)), 2),
         "total_ms": percentiles(ms),
         "fps": round(1e3 / float(np.mean(ms)), 2),
     }
+    if truth is not None:
+        out["frames_with_everyone"] = round(everyone / len(ms), 3)
+    return out
 
 
 def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
@@ -570,9 +585,10 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
 
 
 def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
-    """Recall (OKS ≥ 0.5) and ms per photo against person count and height, on 1280×720
-    scenes of real people from ``shared/tools/crowd_scene.py`` (every proposal pass), and
-    tracked frames per second on the same scenes as a still video (the proposal schedule)."""
+    """Recall (OKS ≥ 0.5) and ms per photo against person count and height, on 1280×720 and
+    640×480 scenes of real people from ``shared/tools/crowd_scene.py`` (every proposal pass),
+    and, on the first scene of each level as a still video, tracked frames per second and the
+    share of frames in which everyone is found (the proposal schedule, Stage III)."""
     import tempfile
 
     from xnect.evaluation import match_greedy, oks
@@ -586,19 +602,20 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
         from xnect.pipeline.loading import load_default_estimator
 
         estimator = load_default_estimator(_cache(args), estimator_options(args))
-    levels = [(12, 90), (12, 60), (24, 120), (6, 150), (12, 250)]
+    levels = [(1280, 720, 12, 90), (1280, 720, 12, 60), (1280, 720, 24, 120),
+              (1280, 720, 6, 150), (1280, 720, 12, 250), (640, 480, 6, 100)]  # fmt: skip
     rows = []
-    for people, height in levels:
+    for width, height_px, people, height in levels:
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run(
                 [sys.executable, str(tool), tmp, "--people", str(people), "--height",
-                 str(height), "--size", "1280x720", "--scenes", "3"],
+                 str(height), "--size", f"{width}x{height_px}", "--scenes", "3"],
                 check=True, capture_output=True,
             )  # fmt: skip
             ann = json.loads((Path(tmp) / "annotations.json").read_text())
             matched = wanted = false = 0
             ms = []
-            stills = []
+            stills, truths = [], []
             for image in ann["images"]:
                 frame = read_image(Path(tmp) / image["file_name"])
                 stills.append(frame)
@@ -608,19 +625,23 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
                 anns = [a for a in ann["annotations"] if a["image_id"] == image["id"]]
                 gt = np.array([a["keypoints"] for a in anns], float).reshape(-1, 17, 3)
                 areas = np.array([a["area"] for a in anns], float)
+                truths.append((gt, areas))
                 m = match_greedy(oks(poses.joints_2d[:, COCO_INDEX], gt, areas), 0.5)
                 matched += len(m.pairs)
                 wanted += len(gt)
                 false += len(poses) - len(m.pairs)
-            tracked = time_tracked(estimator, [stills[0]] * max(args.frames, 30))
+            frames = [stills[0]] * max(args.frames, 30)  # a still video of the first scene
+            tracked = time_tracked(estimator, frames, truth=truths[0])
         rows.append({
-            "people": people, "height_px": height, "scenes": len(ann["images"]),
+            "size": [width, height_px], "people": people, "height_px": height,
+            "scenes": len(ann["images"]),
             "recall_oks50": round(matched / wanted, 3),
             "false_per_scene": round(false / len(ann["images"]), 2),
             "photo_ms": percentiles(ms), "tracked_fps": tracked["fps"],
             "tracked_people_mean": tracked["people_mean"],
+            "tracked_frames_with_everyone": tracked["frames_with_everyone"],
         })  # fmt: skip
-    return {"benchmark": "crowd", "size": [1280, 720], "levels": rows, "peak_rss_mb": peak_rss_mb()}
+    return {"benchmark": "crowd", "levels": rows, "peak_rss_mb": peak_rss_mb()}
 
 
 # --- sessions through the real server --------------------------------------------------------

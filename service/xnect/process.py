@@ -132,7 +132,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
 
         tracker = PerFrameTracker()
         # photos: each on its own; --no-track video: every proposal pass on every frame
-        stream = PersonStream(ScheduleOptions(1, 1), follow=not photos)
+        stream = PersonStream(ScheduleOptions(every_frame=True), follow=not photos)
     bar = _progress(info.frame_count, info.kind != "image" and sys.stderr.isatty())
     history: list[list[object]] = []
     try:

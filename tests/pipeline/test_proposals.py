@@ -85,20 +85,25 @@ def test_schedule_rule() -> None:
         stream.update(poses(1))
     assert [p.whole for p in plans] == [False, False, True, False, False, True]
     assert [p.glance for p in plans] == [False, False, True, False, False, True]
-    assert [p.tile_phase for p in plans] == [1, 2, 3, 4, 0, 1]
-    assert all(p.tile_period == 5 for p in plans)
+    assert [list(p.tiles(4)) for p in plans] == [[1], [2], [3], [], [0], [1]]
+    assert [list(p.tiles(8)) for p in plans] == [[1], [2], [3], [4], [5], [6]]  # ≤ 1 a frame
     stream.update(poses(0))  # the followed person was lost
     plan = stream.next()[1]
     assert plan.whole and not plan.glance  # look again at once, at full size
     stream.update(poses(0))
     plan = stream.next()[1]
     assert plan.whole and not plan.glance  # nobody followed: every frame
-    per_frame = PersonStream(ScheduleOptions(1, 1), follow=False)
+    per_frame = PersonStream(ScheduleOptions(every_frame=True), follow=False)
     for _ in range(3):
         prior, plan = per_frame.next()
         assert prior is None and plan.whole and list(plan.tiles(4)) == [0, 1, 2, 3]
         per_frame.update(poses(1))
-    assert list(ProposalPlan(whole=False, tile_period=0).tiles(9)) == []
+    assert list(ProposalPlan(whole=False, sweep=3, sweep_frames=0).tiles(9)) == []
+    followed = PersonStream(ScheduleOptions(every_frame=True))
+    followed.next()
+    followed.update(poses(1))
+    prior, plan = followed.next()
+    assert prior is not None and plan == FULL
 
 
 def _recall(estimator: Any, folder: Path) -> tuple[int, int, int]:
@@ -142,9 +147,7 @@ def _paste(canvas: np.ndarray, person: np.ndarray, x: int, y: int) -> None:
         canvas[y : y + h, x0:x1] = person[:, x0 - x : x1 - x]
 
 
-def test_a_person_who_walks_in_is_found_within_3_frames(
-    estimator: Any, shared_data: Path
-) -> None:
+def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_data: Path) -> None:
     """A tracked 640×480 stream follows one person; a second walks in from the left at 10 px
     per frame (30 fps: 0.3 m/s at this scale). Once fully inside the frame it is found within
     3 frames, although the whole-frame proposal runs only every 3rd frame."""

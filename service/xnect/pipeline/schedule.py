@@ -14,34 +14,39 @@ from xnect.pipeline.types import FramePoses
 
 @dataclass(frozen=True)
 class ProposalPlan:
-    """Which proposal passes one frame runs. whole: the whole-frame pass; glance: run it at
-    the smaller ``ProposalOptions.glance_side`` (a look for people walking in, who are large
-    when they enter); tiles: the tiles t of ``tile_grid`` with t mod tile_period = tile_phase
-    (tile_period 1: every tile; 0: none). ``FULL`` runs everything (a photo, a stream's first
+    """Which proposal passes one frame runs.
+
+    whole: the whole-frame pass; glance: run it at the smaller ``ProposalOptions.glance_side``
+    (a look for people walking in, who are large when they enter); sweep: None runs every
+    tile of ``tile_grid``, else this frame's index in a sweep over ``sweep_frames`` frames
+    (0: no tiles), which runs at most one tile per frame: tile t with t ≡ sweep (mod P),
+    P = max(sweep_frames, tile count). ``FULL`` runs everything (a photo, a stream's first
     frame)."""
 
     whole: bool
-    tile_phase: int = 0
-    tile_period: int = 1
     glance: bool = False
+    sweep: int | None = None
+    sweep_frames: int = 0
 
     def __post_init__(self) -> None:
-        if self.tile_period < 0 or not 0 <= self.tile_phase < max(self.tile_period, 1):
+        if self.sweep is not None and (self.sweep < 0 or self.sweep_frames < 0):
             raise ValueError(
-                f"tile_phase, tile_period: expected 0 <= phase < period, got "
-                f"{self.tile_phase}, {self.tile_period}"
+                f"sweep, sweep_frames: expected ≥ 0, got {self.sweep}, {self.sweep_frames}"
             )
 
     @property
     def looks(self) -> bool:
         """Whether the plan runs any pass at all."""
-        return self.whole or self.tile_period > 0
+        return self.whole or self.sweep is None or self.sweep_frames > 0
 
     def tiles(self, count: int) -> range:
         """Indices of the tiles this plan runs out of ``count``."""
-        if self.tile_period == 0:
+        if self.sweep is None:
+            return range(count)
+        if self.sweep_frames == 0 or count == 0:
             return range(0)
-        return range(self.tile_phase, count, self.tile_period)
+        period = max(self.sweep_frames, count)
+        return range(self.sweep % period, count, period)
 
 
 FULL = ProposalPlan(whole=True)
@@ -58,13 +63,17 @@ class ScheduleOptions:
       ``whole_every`` frames (3: a person who walks in is found within 3 frames); the full
       whole-frame pass runs on every frame while nobody is followed and on the frame after
       someone was lost;
-    - the native-scale tiles (small people) run as a sweep over ``sweep_frames`` frames: frame
-      i runs the tiles t with t mod sweep_frames = i mod sweep_frames, so every part of the
-      frame is looked at natively once per sweep (0: no sweep).
+    - the native-scale tiles (small people) run as a sweep, at most one tile per frame: frame
+      i runs tile t ≡ i (mod P), P = max(``sweep_frames``, number of tiles), so every part
+      of the frame is looked at natively once every P frames (0: no sweep).
+
+    every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
+    without Stage III); the previous frame's regions are still followed.
     """
 
     whole_every: int = 3
     sweep_frames: int = 15
+    every_frame: bool = False
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
@@ -96,16 +105,12 @@ class PersonStream:
         """This frame's prior regions ((Q, 4) or None) and proposal plan."""
         o, i = self.options, self.frame
         self.frame += 1
-        if not self.follow or i == 0:
+        if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
         whole = search or i % o.whole_every == 0
-        period = o.sweep_frames
         plan = ProposalPlan(
-            whole=whole,
-            glance=whole and not search,
-            tile_phase=i % period if period else 0,
-            tile_period=period,
+            whole=whole, glance=whole and not search, sweep=i, sweep_frames=o.sweep_frames
         )
         return self.regions, plan
 

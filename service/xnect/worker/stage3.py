@@ -165,7 +165,7 @@ def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonS
     with the session's overrides; a session without Stage III runs every proposal pass on
     every frame (per-frame use)."""
     if not options.tracking:
-        return PersonStream(ScheduleOptions(whole_every=1, sweep_frames=1))
+        return PersonStream(ScheduleOptions(every_frame=True))
     whole = options.proposal_whole_every
     sweep = options.proposal_sweep_frames
     return PersonStream(
