@@ -6,12 +6,14 @@ where they become lists of floats.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from xnect.pipeline.types import FramePoses
+from xnect.security import MAX_INT64
 
 
 class PersonResult(BaseModel):
@@ -84,10 +86,14 @@ def people_from_poses(poses: FramePoses) -> list[PersonResult]:
 # Service wire models (`xnect serve`): requests (…Create, FrameIn) and answers (…Public).
 
 
-class Intrinsics(BaseModel):
-    """Pinhole intrinsics in pixels."""
+MIN_FOCAL = 0.5 / math.tan(math.radians(89.5))  # focal length per pixel of size, 179° view
 
-    model_config = ConfigDict(extra="forbid")
+
+class Intrinsics(BaseModel):
+    """Pinhole intrinsics in pixels (finite; the focal lengths at most a 179° view of the
+    frame are checked against the camera's size by ``CameraIn``)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     fx: float = Field(..., gt=0)
     fy: float = Field(..., gt=0)
@@ -99,7 +105,7 @@ class CameraIn(BaseModel):
     """The session's camera. Give `intrinsics` or a horizontal `fov_deg`, or neither (the
     worker's default field of view, 60° unless configured, then applies)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     width: int = Field(..., ge=16, description="frame width, pixels")
     height: int = Field(..., ge=16, description="frame height, pixels")
@@ -110,6 +116,14 @@ class CameraIn(BaseModel):
     def _one_of(self) -> CameraIn:
         if self.intrinsics is not None and self.fov_deg is not None:
             raise ValueError("camera: give intrinsics or fov_deg, not both")
+        k = self.intrinsics
+        # fx ≥ width / (2 tan(89.5°)): at most a 179° view, as fov_deg allows
+        if k is not None and (k.fx < MIN_FOCAL * self.width or k.fy < MIN_FOCAL * self.height):
+            raise ValueError(
+                f"camera.intrinsics: expected fx ≥ {MIN_FOCAL * self.width:.3g} and "
+                f"fy ≥ {MIN_FOCAL * self.height:.3g} px (a view under 179°), got "
+                f"fx={k.fx:.3g}, fy={k.fy:.3g}"
+            )
         return self
 
 
@@ -129,16 +143,16 @@ class CameraPublic(BaseModel):
 class GroundPlane(BaseModel):
     """Optional floor calibration: camera height above the floor and its downward pitch."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     camera_height_m: float = Field(..., gt=0, lt=20, description="metres above the floor")
-    pitch_deg: float = Field(default=0.0, ge=-90, le=90, description="downward tilt, degrees")
+    pitch_deg: float = Field(default=0.0, gt=-90, lt=90, description="downward tilt, degrees")
 
 
 class SessionOptions(BaseModel):
     """Stage III options of one session."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     tracking: bool = Field(
         default=True, description="Stage III (ids, fitting); False: per-frame poses"
@@ -161,7 +175,7 @@ class SessionOptions(BaseModel):
 class SessionCreate(BaseModel):
     """Body of `POST /v1/sessions`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     camera: CameraIn
     ground_plane: GroundPlane | None = None
@@ -214,8 +228,10 @@ class FrameIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    seq: int = Field(..., ge=0, description="frame sequence number")
-    timestamp_us: int = Field(..., ge=0, description="capture time, client's clock, µs")
+    seq: int = Field(..., ge=0, le=MAX_INT64, description="frame sequence number")
+    timestamp_us: int = Field(
+        ..., ge=0, le=MAX_INT64, description="capture time, client's clock, µs"
+    )
     image: bytes = Field(..., description="JPEG/PNG bytes, or raw BGR when shape is given")
     shape: tuple[int, int, int] | None = Field(default=None, description="[H, W, 3] for raw BGR")
     token: str | None = None

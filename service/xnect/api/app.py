@@ -8,7 +8,9 @@ import logging
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 
 from xnect.api.routes import clips, ops, sessions, stream, viewer
 from xnect.api.services import Services, default_estimator_loader
@@ -82,6 +84,7 @@ def create_app(
         summary="Real-time multi-person 3D motion capture from one RGB camera",
         lifespan=lifespan,
     )
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
     app.include_router(ops.router)
     app.include_router(sessions.router)
     app.include_router(stream.router)
@@ -89,6 +92,24 @@ def create_app(
     app.include_router(viewer.router)
     _document_websocket(app)
     return app
+
+
+MAX_ERRORS = 10
+MAX_ERROR_CHARS = 200
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with where and what, never the input itself: a rejected value may be huge or not
+    JSON (NaN), and echoing it back is what turned bad input into 500s."""
+    detail = [
+        {
+            "loc": [str(x)[:MAX_ERROR_CHARS] for x in e.get("loc", ())],
+            "msg": str(e.get("msg", ""))[:MAX_ERROR_CHARS],
+            "type": str(e.get("type", "")),
+        }
+        for e in exc.errors()[:MAX_ERRORS]
+    ]
+    return JSONResponse({"detail": detail}, status_code=422)
 
 
 def _document_websocket(app: FastAPI) -> None:

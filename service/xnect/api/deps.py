@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import secrets
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, status
 from starlette.requests import HTTPConnection
 
 from xnect.api.services import Services
+from xnect.security import same_secret
 from xnect.worker.registry import LiveSession, SessionNotFoundError
 
 SESSION_TOKEN_HEADER = "x-session-token"
@@ -39,7 +39,7 @@ def api_key_problem(conn: HTTPConnection, services: Services) -> str | None:
     given = bearer(conn)
     if given is None:
         return "API key required: send 'Authorization: Bearer <key>'"
-    if not any(secrets.compare_digest(given, k) for k in keys):
+    if not any(same_secret(given, k) for k in keys):
         return "API key not accepted"
     return None
 

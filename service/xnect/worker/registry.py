@@ -23,6 +23,7 @@ import msgpack
 import numpy as np
 
 from xnect.pipeline.schedule import PersonStream
+from xnect.security import same_secret
 from xnect.wire import FrameResult, GroundPlane, SessionOptions, StreamError
 from xnect.worker.metrics import Metrics
 from xnect.worker.stage3 import CameraSpec, SessionTracker
@@ -142,7 +143,7 @@ class LiveSession:
         self._lock = threading.Lock()
 
     def check_token(self, token: str | None) -> bool:
-        return token is not None and secrets.compare_digest(token, self.token)
+        return same_secret(token, self.token)
 
     def touch(self) -> None:
         self.last_active_us = now_us()

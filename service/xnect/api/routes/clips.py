@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import asyncio
-import secrets
+import errno
 import shutil
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.responses import FileResponse
+from pydantic import ValidationError
 from starlette.requests import HTTPConnection
 
 from xnect.api.deps import CLIP_TOKEN_HEADER, ApiKey, ServicesDep, token_of
 from xnect.api.services import Services
+from xnect.security import same_secret
 from xnect.wire import (
     CameraIn,
     ClipCreated,
@@ -71,7 +73,7 @@ def _owned_row(conn: HTTPConnection, services: Services, clip_id: str) -> ClipRo
             status.HTTP_403_FORBIDDEN,
             f"clip {clip_id}: token required (X-Clip-Token header or ?token=)",
         )
-    if not secrets.compare_digest(token, row.token):
+    if not same_secret(token, row.token):
         raise HTTPException(status.HTTP_403_FORBIDDEN, f"clip {clip_id}: wrong token")
     return row
 
@@ -84,10 +86,10 @@ def _camera_of(
     try:
         fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
         return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy), fov_deg
-    except ValueError as exc:
+    except ValueError as exc:  # pydantic's ValidationError included (NaN, inf, fx ≤ 0)
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"intrinsics {intrinsics!r}: expected fx,fy,cx,cy in pixels with fx, fy > 0",
+            f"intrinsics {intrinsics[:64]!r}: expected finite fx,fy,cx,cy in pixels, fx, fy > 0",
         ) from exc
 
 
@@ -146,7 +148,15 @@ async def create_clip(
                         status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
                         f"upload over {limit} bytes: the limit is {limit} bytes",
                     )
-                await asyncio.to_thread(fh.write, chunk)
+                try:
+                    await asyncio.to_thread(fh.write, chunk)
+                except OSError as exc:
+                    if exc.errno != errno.ENOSPC:
+                        raise
+                    raise HTTPException(
+                        status.HTTP_507_INSUFFICIENT_STORAGE,
+                        f"upload stopped after {size} bytes: the worker's disk is full",
+                    ) from exc
         if size == 0:
             raise HTTPException(status.HTTP_411_LENGTH_REQUIRED, "empty upload: expected a video")
         part.replace(folder / INPUT_NAME)
@@ -157,7 +167,11 @@ async def create_clip(
             )
         except ClipError as exc:
             raise HTTPException(exc.status, f"{filename or 'upload'}: {exc.message}") from exc
-        camera = CameraIn(width=info.width, height=info.height, intrinsics=k, fov_deg=fov)
+        try:
+            camera = CameraIn(width=info.width, height=info.height, intrinsics=k, fov_deg=fov)
+        except ValidationError as exc:
+            msg = "; ".join(e["msg"] for e in exc.errors())
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg[:300]) from exc
         row = services.clips.insert(
             clip_id, filename, size, info, camera, SessionOptions(tracking=tracking)
         )

@@ -20,6 +20,7 @@ from xnect.api.deps import (
     session_token_problem,
 )
 from xnect.api.routes.sessions import ERRORS
+from xnect.security import MAX_INT64
 from xnect.wire import ErrorBody, FrameResult, StreamError
 from xnect.worker.decode import FrameError, decode_frame_in, decode_image, parse_frame_message
 from xnect.worker.registry import FrameNotProcessedError, Outgoing, SessionNotFoundError, now_us
@@ -66,8 +67,8 @@ async def post_frame(
     request: Request,
     session: OwnedSessionDep,
     services: ServicesDep,
-    seq: Annotated[int | None, Query(ge=0)] = None,
-    timestamp_us: Annotated[int | None, Query(ge=0)] = None,
+    seq: Annotated[int | None, Query(ge=0, le=MAX_INT64)] = None,
+    timestamp_us: Annotated[int | None, Query(ge=0, le=MAX_INT64)] = None,
 ) -> FrameResult:
     """Process one frame (raw JPEG/PNG body) and answer its result."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()

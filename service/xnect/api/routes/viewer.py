@@ -20,6 +20,8 @@ router = APIRouter(tags=["viewer"], include_in_schema=False)
 
 def viewer_file(name: str, root: Path = VIEWER_DIR) -> Path:
     """The file `name` under `root`, refusing anything outside it or of an unknown type."""
+    if "\x00" in name:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "viewer file not found")
     path = (root / name).resolve()
     if not path.is_relative_to(root.resolve()) or path.suffix not in MEDIA_TYPES:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"viewer file {name!r} not found")
