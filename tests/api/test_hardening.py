@@ -104,3 +104,19 @@ def test_sequence_numbers_beyond_64_bits(
 @pytest.mark.parametrize("path", ["/viewer/%00", "/viewer/a%00.js", "/viewer/..%2f..%2fetc"])
 def test_odd_viewer_paths_are_404(http: httpx.Client, path: str) -> None:
     assert http.get(path).status_code == 404
+
+
+def test_tokens_never_reach_the_log(
+    http: httpx.Client, server: Any, live: dict[str, Any], vtest_jpegs: list[bytes]
+) -> None:
+    token = live["token"]
+    with connect(f"{live['ws_url']}?token={token}&format=json") as ws:
+        ws.send(msgpack.packb({"seq": 1, "timestamp_us": 1, "image": vtest_jpegs[0]}))
+        ws.recv(timeout=60)
+    r = http.post(f"/v1/sessions/{live['id']}/frames", params={"token": token, "api_key": "k" * 20},
+                  content=vtest_jpegs[0], headers={"Content-Type": "image/jpeg"})  # fmt: skip
+    assert r.status_code == 200
+    log = server.log.read_text(errors="replace")
+    assert f"/v1/sessions/{live['id']}/stream" in log  # uvicorn logs each WebSocket handshake
+    assert token not in log and "k" * 20 not in log
+    assert "token=REDACTED" in log

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import re
 import signal
 import sys
 import time
@@ -40,8 +41,29 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out)
 
 
+_SECRET_IN_QUERY = re.compile(r"((?:^|[?&;])(?:token|api_key)=)[^&\s\"']*", re.IGNORECASE)
+
+
+def redact(text: str) -> str:
+    """``text`` with the values of ``token=`` and ``api_key=`` query parameters replaced."""
+    return _SECRET_IN_QUERY.sub(r"\1REDACTED", text)
+
+
+class RedactSecrets(logging.Filter):
+    """Removes session tokens and API keys from log records (uvicorn's access log writes
+    every request's path with its query string)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
 def configure_logging(fmt: str, level: int = logging.INFO) -> None:
     handler = logging.StreamHandler(sys.stderr)
+    handler.addFilter(RedactSecrets())
     if fmt == "json":
         handler.setFormatter(JsonFormatter())
     else:

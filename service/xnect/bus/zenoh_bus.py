@@ -25,12 +25,15 @@ def make_config(
     multicast_scouting: bool = False,
     mode: str = "peer",
 ) -> zenoh.Config:
-    """A zenoh config with explicit endpoints (e.g. ``tcp/127.0.0.1:7447``)."""
+    """A zenoh config with explicit endpoints (e.g. ``tcp/127.0.0.1:7447``). Without listen
+    endpoints a peer listens on loopback only (zenoh's own default is every interface)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
