@@ -58,7 +58,7 @@ class WorkerInfo:
             worker_id=str(status["worker_id"]),
             http_url=status.get("http_url"),
             ready=bool(status.get("ready", False)),
-            sessions=len(status.get("sessions", [])),
+            sessions=int(status.get("session_count", len(status.get("sessions", [])))),
             max_sessions=int(status.get("max_sessions", 1)),
             queue_depth=int(status.get("queue_depth", 0)),
             busy=float(status.get("busy", 0.0)),

@@ -307,7 +307,10 @@ class WorkerStatus(BaseModel):
     ready: bool
     models: str
     tracker: str
-    sessions: list[SessionLoad]
+    sessions: list[SessionLoad] = Field(
+        ..., description="per-session load; empty on the zenoh bus when API keys are on"
+    )
+    session_count: int
     max_sessions: int
     queue_depth: int
     frames_processed: int

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -116,3 +117,44 @@ def test_session_and_clip_limits(guarded: ServerProcess) -> None:
             assert r.status_code == 413 and "limit is 200000" in r.json()["detail"]
         assert http.get("/v1/clips").json()["clips"] == []
         assert list((guarded.data_dir / "clips").iterdir()) == []
+
+
+def test_probes_and_the_bus_name_no_session_without_a_key(
+    guarded: ServerProcess, vtest_jpegs: list[bytes]
+) -> None:
+    """With API keys on: /metrics without a key and the zenoh status queryable give counts,
+    not session ids; with the key /metrics has the per-session series. A non-ASCII key is a
+    401, not a 500."""
+    import json
+
+    import zenoh
+    from xnect.bus.zenoh_bus import make_config
+
+    auth = {"Authorization": f"Bearer {KEY}"}
+    with httpx.Client(base_url=guarded.url, timeout=60, headers=auth) as http:
+        s = http.post("/v1/sessions", json={"camera": {"width": 768, "height": 576}}).json()
+        try:
+            r = http.post(
+                f"/v1/sessions/{s['id']}/frames",
+                content=vtest_jpegs[1],
+                headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},
+            )
+            assert r.status_code == 200, r.text
+            keyed = http.get("/metrics").text
+            assert s["id"] in keyed
+            anon = httpx.get(guarded.url + "/metrics", timeout=30)
+            assert anon.status_code == 200 and "xnect_sessions" in anon.text
+            assert s["id"] not in anon.text
+            odd = httpx.get(guarded.url + "/v1/sessions", headers={"Authorization": b"Bearer \xe9"})
+            assert odd.status_code == 401
+            odd = httpx.get(guarded.url + "/v1/sessions?api_key=%C3%A9")
+            assert odd.status_code == 401
+            with zenoh.open(make_config(connect=[guarded.zenoh])) as client:
+                time.sleep(0.5)
+                replies = [r.ok for r in client.get("xnect/v1/workers/*") if r.ok]
+            status = [json.loads(r.payload.to_bytes()) for r in replies]
+            assert status and all(x["sessions"] == [] for x in status)
+            assert max(x["session_count"] for x in status) >= 1
+            assert s["id"] not in json.dumps(status)
+        finally:
+            http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})

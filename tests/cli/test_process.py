@@ -65,8 +65,14 @@ def test_image_to_stdout(model_cache: Path | None, shared_data: Path) -> None:
 
 def test_folder_to_file(model_cache: Path | None, shared_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "out.jsonl"
-    proc = run_xnect("process", str(shared_data / "coco"), "--out", str(out),
-                     "--no-track", model_cache=model_cache)
+    proc = run_xnect(
+        "process",
+        str(shared_data / "coco"),
+        "--out",
+        str(out),
+        "--no-track",
+        model_cache=model_cache,
+    )
     assert proc.returncode == 0, proc.stderr
     lines = out.read_text().splitlines()
     assert [json.loads(x)["frame"] for x in lines] == [0, 1, 2, 3]
@@ -149,8 +155,13 @@ def test_corrupt_input_is_a_clear_error(
 
 
 def test_bad_intrinsics(model_cache: Path | None, shared_data: Path) -> None:
-    proc = run_xnect("process", str(shared_data / "coco" / "000000000785.jpg"),
-                     "--intrinsics", "1,2,3", model_cache=model_cache)
+    proc = run_xnect(
+        "process",
+        str(shared_data / "coco" / "000000000785.jpg"),
+        "--intrinsics",
+        "1,2,3",
+        model_cache=model_cache,
+    )
     assert proc.returncode == 2
     assert "fx,fy,cx,cy" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -167,15 +178,14 @@ def test_skeleton_command() -> None:
     assert all(n == n.lower() and " " not in n for n in names)
 
 
-def test_video_to_bvh_per_person(
-    model_cache: Path | None, vtest_avi: Path, tmp_path: Path
-) -> None:
+def test_video_to_bvh_per_person(model_cache: Path | None, vtest_avi: Path, tmp_path: Path) -> None:
     from xnect.tracking.bvh import read_bvh
 
     clip = cut_video(vtest_avi, tmp_path / "vtest30.avi", 30)
     out = tmp_path / "bvh"
-    proc = run_xnect("process", str(clip), "--format", "bvh", "--out", str(out),
-                     model_cache=model_cache)
+    proc = run_xnect(
+        "process", str(clip), "--format", "bvh", "--out", str(out), model_cache=model_cache
+    )
     assert proc.returncode == 0, proc.stderr
     files = sorted(out.glob("person_*.bvh"))
     assert files, proc.stderr

@@ -241,7 +241,8 @@ class Services:
 
     # --- status ---------------------------------------------------------------------------
 
-    def status(self) -> WorkerStatus:
+    def status(self, with_ids: bool = True) -> WorkerStatus:
+        """with_ids: list the sessions (ids and load); else only their count."""
         sessions = self.registry.all()
         counts = self.clips.counts()
         loop = self.loop
@@ -258,7 +259,9 @@ class Services:
                     frames_dropped=s.frames_dropped,
                 )
                 for s in sessions
+                if with_ids
             ],
+            session_count=len(sessions),
             max_sessions=self.settings.max_sessions,
             queue_depth=self.registry.queue_depth(),
             frames_processed=loop.frames,
@@ -271,7 +274,9 @@ class Services:
         )
 
     def status_json(self) -> dict[str, object]:
-        return self.status().model_dump(mode="json")
+        """The zenoh queryable's answer: anyone on the bus may ask, so with API keys on it
+        names no session."""
+        return self.status(with_ids=not self.settings.auth_required).model_dump(mode="json")
 
 
 __all__ = ["Services", "default_estimator_loader", "now_us"]

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Request, Response, status
 
-from xnect.api.deps import ApiKey, ServicesDep
+from xnect.api.deps import ApiKey, ServicesDep, api_key_problem
 from xnect.wire import Health, Readiness, WorkerStatus
 
 router = APIRouter(tags=["ops"])
@@ -38,12 +38,16 @@ def readyz(services: ServicesDep, response: Response) -> Readiness:
     response_class=Response,
     responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}},
 )
-def metrics(services: ServicesDep) -> Response:
+def metrics(services: ServicesDep, request: Request) -> Response:
     """Prometheus metrics: stage latencies, frames processed/dropped per session, queue depth,
-    sessions, clip jobs."""
+    sessions, clip jobs. With API keys on, the per-session series (labelled with session ids)
+    are only shown to a caller with a key."""
     for state, n in services.clips.counts().items():
         services.metrics.clip_jobs.labels(state).set(n)
-    return Response(services.metrics.render(), media_type="text/plain; version=0.0.4")
+    text = services.metrics.render()
+    if api_key_problem(request, services) is not None:
+        text = b"".join(line for line in text.splitlines(keepends=True) if b'session="' not in line)
+    return Response(text, media_type="text/plain; version=0.0.4")
 
 
 @router.get("/v1/status", response_model=WorkerStatus, dependencies=[ApiKey])
