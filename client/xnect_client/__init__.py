@@ -13,6 +13,7 @@ from xnect_client.errors import (
     NotFoundError,
     ServerUnreachableError,
     SessionClosedError,
+    StreamFrameError,
     UnavailableError,
     XnectError,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "SessionClosedError",
     "SkeletonInfo",
     "StreamError",
+    "StreamFrameError",
     "UnavailableError",
     "XnectError",
 ]

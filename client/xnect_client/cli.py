@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from xnect_client.client import DEFAULT_URL, DEFAULT_ZENOH, Client
-from xnect_client.errors import XnectError
+from xnect_client.errors import SessionClosedError, StreamFrameError, XnectError
 from xnect_client.models import FrameResult, StreamError
 
 
@@ -133,7 +133,14 @@ def cmd_stream(args: argparse.Namespace) -> int:
         t0 = time.monotonic()
 
         def read_results() -> None:
-            for result in session:
+            while True:
+                try:
+                    result = session.next_result()
+                except StreamFrameError as exc:
+                    _log(f"error: {exc}")
+                    continue
+                except SessionClosedError:
+                    break
                 latest["result"] = result
                 if out is not None:
                     out.write(result.model_dump_json(exclude_none=True) + "\n")

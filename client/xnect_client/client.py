@@ -174,9 +174,12 @@ class Client:
         give_up_after_s: float | None = 120.0,
         on_reconnect: Callable[[Session], None] | None = None,
         connect_timeout: float = 10.0,
+        raise_errors: bool = True,
     ) -> Session:
         """Open a live session and its stream. camera: (width, height) of the frames you will
-        send (plus fov_deg or intrinsics fx, fy, cx, cy in pixels), or a `CameraIn`."""
+        send (plus fov_deg or intrinsics fx, fy, cx, cy in pixels), or a `CameraIn`.
+        raise_errors: a frame the server refuses raises `StreamFrameError` from the results
+        (False: it is only kept in `session.errors`)."""
         gp = GroundPlane.model_validate(ground_plane) if isinstance(ground_plane, dict) \
             else ground_plane  # fmt: skip
         request = SessionCreate(
@@ -188,6 +191,7 @@ class Client:
         session = Session(
             self, request, created, max_in_flight=max_in_flight, reconnect=reconnect,
             backoff=backoff, give_up_after_s=give_up_after_s, on_reconnect=on_reconnect,
+            raise_errors=raise_errors,
         )  # fmt: skip
         if not session.wait_connected(connect_timeout):
             session.close()

@@ -17,6 +17,20 @@ class SessionClosedError(XnectError):
     """The live session was closed (by `close()`, the server, or a failed reconnect)."""
 
 
+class StreamFrameError(XnectError):
+    """The server refused or failed one frame of a live session (a ``StreamError`` on the
+    stream): ``code`` (e.g. ``size_mismatch``, ``bad_image``), the server's ``message`` and
+    the ``frame`` sequence number (None when unknown). The session goes on."""
+
+    def __init__(self, session_id: str | None, code: str, message: str, frame: int | None):
+        where = f"frame {frame}" if frame is not None else "a frame"
+        super().__init__(f"session {session_id}: {where}: {code}: {message}")
+        self.session_id = session_id
+        self.code = code
+        self.message = message
+        self.frame = frame
+
+
 class HTTPError(XnectError):
     """The server answered an HTTP error; `status` and `detail` are the server's."""
 

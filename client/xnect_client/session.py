@@ -29,6 +29,7 @@ from xnect_client.errors import (
     NotFoundError,
     ServerUnreachableError,
     SessionClosedError,
+    StreamFrameError,
     XnectError,
 )
 from xnect_client.models import (
@@ -88,6 +89,9 @@ class Session:
 
     `id` and `token` change when the session is re-created after a server restart;
     `reconnects` counts the reconnections, `errors` keeps the last per-frame `StreamError`s.
+    With ``raise_errors`` (the default) each of those is also raised, in its place among the
+    results, from `next_result` and iteration as a `StreamFrameError` (the session goes on:
+    iterate again).
     """
 
     def __init__(
@@ -103,6 +107,7 @@ class Session:
         on_error: Callable[[StreamError], None] | None = None,
         jpeg_quality: int = 90,
         results_buffer: int = 1024,
+        raise_errors: bool = True,
     ) -> None:
         if max_in_flight < 1:
             raise ValueError(f"max_in_flight {max_in_flight}: expected at least 1")
@@ -116,6 +121,7 @@ class Session:
         self.on_reconnect = on_reconnect
         self.on_error = on_error
         self.jpeg_quality = jpeg_quality
+        self.raise_errors = raise_errors
         self.reconnects = 0
         self.recreated = 0
         self.dropped_offline = 0
@@ -217,11 +223,14 @@ class Session:
         return await asyncio.to_thread(self.send, frame, timestamp_us)
 
     def next_result(self, timeout: float | None = None) -> FrameResult:
-        """The next result; raises TimeoutError after `timeout` s, SessionClosedError at the end."""
+        """The next result; raises TimeoutError after `timeout` s, StreamFrameError for a
+        frame the server refused, SessionClosedError at the end."""
         try:
             item = self._results.get(timeout=timeout)
         except queue.Empty:
             raise TimeoutError(f"session {self.id}: no result in {timeout} s") from None
+        if isinstance(item, StreamError):
+            raise StreamFrameError(item.session_id or self.id, item.code, item.message, item.frame)
         if item is _END:
             self._results.put(_END)  # every further reader sees the end too
             if self._failure is not None:
@@ -230,9 +239,14 @@ class Session:
         return item
 
     def __iter__(self) -> Iterator[FrameResult]:
+        return self.results()
+
+    def results(self, timeout: float | None = None) -> Iterator[FrameResult]:
+        """Results until the session closes; each wait at most `timeout` s (TimeoutError),
+        a refused frame raises StreamFrameError."""
         while True:
             try:
-                yield self.next_result()
+                yield self.next_result(timeout)
             except SessionClosedError:
                 if self._failure is not None:
                     raise
@@ -434,8 +448,10 @@ class Session:
             self.errors.append(item)
             if self.on_error is not None:
                 self.on_error(item)
-            return
-        self.received += 1
+            if not self.raise_errors:
+                return
+        else:
+            self.received += 1
         while True:
             try:
                 self._results.put_nowait(item)
