@@ -12,6 +12,7 @@ from typing import Any
 
 import msgpack
 
+from xnect_client.errors import ServerUnreachableError
 from xnect_client.models import FrameResult
 
 PREFIX = "xnect/v1"
@@ -46,7 +47,14 @@ class Subscription:
         self._queue: queue.Queue[FrameResult | None] = queue.Queue(maxsize=buffer)
         self.received = 0
         self.bad = 0
-        self._zenoh = zenoh.open(zenoh_config(connect))
+        try:
+            self._zenoh = zenoh.open(zenoh_config(connect))
+        except zenoh.ZError as exc:
+            raise ServerUnreachableError(
+                f"zenoh {', '.join(connect)}: cannot connect ({exc}); pass the session's "
+                "--token to read its WebSocket instead, or start the worker with "
+                "--zenoh-listen tcp/127.0.0.1:7447"
+            ) from exc
         self._sub = self._zenoh.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:

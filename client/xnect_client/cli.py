@@ -22,7 +22,12 @@ from pathlib import Path
 from typing import IO, Any
 
 from xnect_client.client import DEFAULT_URL, DEFAULT_ZENOH, Client
-from xnect_client.errors import SessionClosedError, StreamFrameError, XnectError
+from xnect_client.errors import (
+    ServerUnreachableError,
+    SessionClosedError,
+    StreamFrameError,
+    XnectError,
+)
 from xnect_client.models import FrameResult, StreamError
 
 
@@ -276,16 +281,26 @@ def cmd_vmc(args: argparse.Namespace) -> int:
     return 0
 
 
+def _server_options(parser: argparse.ArgumentParser, url: Any, key: Any) -> None:
+    parser.add_argument(
+        "--url", default=url, help=f"server base URL (default: $XNECT_URL or {DEFAULT_URL})"
+    )
+    parser.add_argument("--api-key", default=key, help="API key (default: $XNECT_API_KEY)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="xnect-client", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
-    parser.add_argument("--url", default=os.environ.get("XNECT_URL", DEFAULT_URL),
-                        help="server base URL (default $XNECT_URL or %(default)s)")  # fmt: skip
-    parser.add_argument("--api-key", default=os.environ.get("XNECT_API_KEY"))
+    _server_options(parser, os.environ.get("XNECT_URL", DEFAULT_URL),
+                    os.environ.get("XNECT_API_KEY"))  # fmt: skip
+    # the same options after the subcommand (xnect-client stream --url ...) win
+    common = argparse.ArgumentParser(add_help=False)
+    _server_options(common, argparse.SUPPRESS, argparse.SUPPRESS)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("stream", help="stream a camera or a video file, print/forward results")
+    p = sub.add_parser("stream", parents=[common],
+                       help="stream a camera or a video file, print/forward results")  # fmt: skip
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--camera", type=int, help="camera index (OpenCV)")
     src.add_argument("--video", help="video file")
@@ -310,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-track", action="store_true", help="per-frame poses (no Stage III)")
     p.set_defaults(func=cmd_stream)
 
-    p = sub.add_parser("upload", help="upload a clip, wait, download its motion")
+    p = sub.add_parser("upload", parents=[common], help="upload a clip, wait, download its motion")
     p.add_argument("file")
     p.add_argument("--out", default=None, help="motion.bvh or motion.jsonl (default FILE.jsonl)")
     p.add_argument("--fov", type=float, default=None)
@@ -324,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("subscribe", cmd_subscribe, "print (and record) a session's results"),
         ("vmc", cmd_vmc, "send a session's person to a VMC receiver (VSeeFace, EVMC4U, ...)"),
     ):
-        p = sub.add_parser(name, help=text)
+        p = sub.add_parser(name, parents=[common], help=text)
         p.add_argument("session_id")
         p.add_argument(
             "--zenoh",
@@ -356,6 +371,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
+    except ServerUnreachableError as exc:
+        _log(f"error: {exc}")
+        if "zenoh" not in str(exc):
+            _log(f"is a worker running at {args.url}? Start one there with `make serve` (or "
+                 "`xnect serve`), or point at yours with --url URL or XNECT_URL")  # fmt: skip
+        return 2
     except (XnectError, ValueError, FileNotFoundError, TimeoutError) as exc:
         _log(f"error: {exc}")
         return 2

@@ -235,6 +235,9 @@ class Client:
         if intrinsics is not None:
             params["intrinsics"] = ",".join(str(float(v)) for v in intrinsics)
 
+        # The route and the key first (a wrong --url or key fails before the file is sent).
+        self._request("GET", "/v1/clips")
+
         def chunks() -> Iterator[bytes]:
             sent = 0
             with path.open("rb") as fh:

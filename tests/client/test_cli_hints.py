@@ -1,0 +1,53 @@
+"""`xnect-client` says what went wrong and what to do (issue 12, first-hour friction)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from live_server import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def client_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    e = dict(os.environ, PYTHONPATH=str(REPO / "client"), **(env or {}))
+    e.pop("XNECT_URL", None)
+    e.update(env or {})
+    return subprocess.run(
+        [sys.executable, "-m", "xnect_client.cli", *args],
+        capture_output=True, text=True, timeout=120, env=e,
+    )  # fmt: skip
+
+
+def test_no_worker_names_the_url_and_how_to_start_one(tmp_path: Path) -> None:
+    url = f"http://127.0.0.1:{free_port()}"
+    clip = tmp_path / "clip.avi"
+    clip.write_bytes(b"x" * 10)
+    for args in (["--url", url, "upload", str(clip)], ["upload", str(clip), "--url", url]):
+        done = client_cli(*args)
+        assert done.returncode == 2, done.stderr
+        assert url in done.stderr and "make serve" in done.stderr and "XNECT_URL" in done.stderr
+    done = client_cli("upload", str(clip), env={"XNECT_URL": url})
+    assert url in done.stderr
+    assert "XNECT_URL" in client_cli("--help").stdout
+    assert "--url" in client_cli("upload", "--help").stdout
+
+
+def test_upload_to_a_wrong_path_fails_before_sending_the_file(server: Any, tmp_path: Path) -> None:
+    big = tmp_path / "big.avi"
+    big.write_bytes(os.urandom(1 << 20))
+    done = client_cli("upload", str(big), "--url", server.url + "/not-xnect")
+    assert done.returncode == 2
+    assert "GET " in done.stderr and "/not-xnect/v1/clips" in done.stderr and "404" in done.stderr
+
+
+def test_vmc_without_zenoh_says_to_use_the_token(server: Any) -> None:
+    done = client_cli("vmc", "0123456789abcdef", "--url", server.url,
+                      "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--frames", "1")  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert "--token" in done.stderr and "--zenoh-listen" in done.stderr
+    assert "Traceback" not in done.stderr
