@@ -79,6 +79,13 @@ class Settings(BaseSettings):
     batch_window_ms: float = Field(
         0.0, ge=0, le=100, description="wait this long for other sessions' frames to batch them"
     )
+    max_json_bytes: int = Field(
+        64 * 1024, ge=1024, description="largest JSON request body (session create), bytes"
+    )
+    max_connections: int = Field(
+        512, ge=8, description="open HTTP/WebSocket connections before new ones get 503"
+    )
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections close after, s")
     max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024)
     clip_batch: int = Field(4, ge=1, description="clip frames per step between live batches")
     proposal_whole_every: int = Field(

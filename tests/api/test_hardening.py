@@ -120,3 +120,24 @@ def test_tokens_never_reach_the_log(
     assert f"/v1/sessions/{live['id']}/stream" in log  # uvicorn logs each WebSocket handshake
     assert token not in log and "k" * 20 not in log
     assert "token=REDACTED" in log
+
+
+def test_json_bodies_over_the_limit_are_413_and_not_echoed(http: httpx.Client) -> None:
+    big = '{"camera": {"width": 640, "height": 480}, "pad": "' + "x" * 200_000 + '"}'
+    r = http.post("/v1/sessions", content=big, headers={"Content-Type": "application/json"})
+    assert r.status_code == 413 and "limit is" in r.json()["detail"], r.text[:300]
+
+    def chunks() -> Iterator[bytes]:  # no Content-Length: counted as it streams
+        yield b'{"camera": {"width": 640, "height": 480}, "pad": "'
+        for _ in range(50):
+            yield b"y" * 10_000
+        yield b'"}'
+
+    with httpx.Client(base_url=str(http.base_url), timeout=60) as fresh:
+        r = fresh.post("/v1/sessions", content=chunks(), headers={"Content-Type": "application/json"})
+        assert r.status_code == 413, r.text[:300]
+    # a bad field of 40 kB inside the limit: its value is not echoed back
+    bad = '{"camera": {"width": "' + "z" * 40_000 + '", "height": 480}}'
+    r = http.post("/v1/sessions", content=bad, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and len(r.content) < 2000, len(r.content)
+    assert http.get("/healthz").status_code == 200

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
@@ -85,6 +86,7 @@ def create_app(
         lifespan=lifespan,
     )
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_middleware(JsonBodyLimit, max_bytes=settings.max_json_bytes)
     app.include_router(ops.router)
     app.include_router(sessions.router)
     app.include_router(stream.router)
@@ -92,6 +94,61 @@ def create_app(
     app.include_router(viewer.router)
     _document_websocket(app)
     return app
+
+
+class JsonBodyLimit:
+    """ASGI middleware: a JSON request body over ``max_bytes`` is answered 413 before it is
+    parsed (declared by Content-Length, or counted while it streams in)."""
+
+    def __init__(self, app: Any, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or not _is_json(scope):
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.max_bytes:
+            await self._refuse(send, int(declared))
+            return
+        # JSON bodies are small: read it all (up to the limit), then hand it on.
+        body, more = b"", True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":
+                await self.app(scope, receive, send)  # a disconnect: let the app see it
+                return
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+            if len(body) > self.max_bytes:
+                await self._refuse(send, len(body))
+                return
+        replayed = False
+
+        async def replay() -> Any:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+    async def _refuse(self, send: Any, size: int) -> None:
+        body = json.dumps(
+            {"detail": f"JSON body of {size} bytes or more: the limit is {self.max_bytes} bytes"}
+        ).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})  # fmt: skip
+        await send({"type": "http.response.body", "body": body})
+
+
+def _is_json(scope: Any) -> bool:
+    ctype = dict(scope["headers"]).get(b"content-type", b"")
+    return ctype.split(b";")[0].strip().lower() == b"application/json"
 
 
 MAX_ERRORS = 10

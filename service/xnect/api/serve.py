@@ -120,6 +120,8 @@ def main(args: argparse.Namespace) -> int:
         log_config=None,
         access_log=False,
         timeout_graceful_shutdown=10,
+        limit_concurrency=settings.max_connections,
+        timeout_keep_alive=settings.keep_alive_s,
         # Frames over the limit get a stream error; only messages over twice the limit close
         # the socket (1009 message too big).
         ws_max_size=2 * settings.max_frame_bytes + 64 * 1024,
