@@ -79,7 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("process", help="run the pipeline on an image, a folder or a video")
     p.add_argument("input", help="image file, folder of images, or video file")
     p.add_argument("--out", default=None, help="output file (default: stdout)")
-    p.add_argument("--format", choices=["jsonl", "bvh"], default="jsonl")
+    p.add_argument("--format", choices=["jsonl", "bvh"], default="jsonl",
+                   help="jsonl: --out FILE.jsonl (or stdout); bvh: --out FOLDER")
+    p.add_argument("--min-seconds", type=float, default=0.0,
+                   help="bvh: only people seen for at least this long")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in pixels")
     p.add_argument("--models", default="default", help="model family or folder")
     p.add_argument("--cache-dir", default=None)

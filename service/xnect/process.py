@@ -90,6 +90,30 @@ def stage3_tracker(
     return make_tracker(camera, None, SessionOptions())
 
 
+JSONL_SUFFIXES = (".jsonl", ".json", ".ndjson")
+
+
+def check_output(out: str | None, fmt: str) -> None:
+    """Refuse an --out the chosen format cannot write (never JSON lines in motion.fbx)."""
+    if out is None:
+        return
+    suffix = Path(out).suffix.lower()
+    if fmt == "bvh":
+        if suffix and not Path(out).is_dir():
+            raise InputError(
+                f"--out {out}: --format bvh writes a folder (person_<id>.bvh and index.json); "
+                "give a folder name"
+            )
+        return
+    if suffix == ".bvh":
+        raise InputError(f"--out {out}: for BVH use --format bvh --out FOLDER")
+    if suffix not in JSONL_SUFFIXES:
+        raise InputError(
+            f"--out {out}: unknown output format {suffix or '(no extension)'!r}; expected "
+            f"{', '.join(JSONL_SUFFIXES)} (JSON lines) or --format bvh --out FOLDER"
+        )
+
+
 def _progress(total: int | None, enabled: bool) -> object:
     from tqdm import tqdm
 
@@ -147,7 +171,9 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
     if args.format == "bvh":
         from xnect.tracking.bvh import write_bvh
 
-        paths = write_bvh(history, info.fps or 30.0, Path(args.out))  # type: ignore[arg-type]
+        paths = write_bvh(
+            history, info.fps or 30.0, Path(args.out), args.min_seconds  # type: ignore[arg-type]
+        )
         print(json.dumps({"bvh": {str(k): str(v) for k, v in paths.items()}}), file=sys.stderr)
     return 0
 
@@ -163,6 +189,7 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         with ExitStack() as stack:
+            check_output(args.out, args.format)
             if args.out is not None and args.format == "jsonl":
                 out: IO[str] = stack.enter_context(_atomic_text(Path(args.out)))
             else:

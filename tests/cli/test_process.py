@@ -194,3 +194,55 @@ def test_video_to_bvh_per_person(model_cache: Path | None, vtest_avi: Path, tmp_
         assert 1 <= data.motion.shape[0] <= 30
         assert data.motion.shape[1] == sum(len(c) for c in data.channels)
         assert data.frame_time == pytest.approx(0.1, rel=1e-3)  # vtest.avi is 10 fps
+
+
+def test_bvh_index_lines_people_up_and_min_seconds_filters(
+    model_cache: Path | None, vtest_avi: Path, tmp_path: Path
+) -> None:
+    from xnect.tracking.bvh import read_bvh
+
+    clip = cut_video(vtest_avi, tmp_path / "vtest40.avi", 40)
+    out = tmp_path / "bvh"
+    proc = run_xnect("process", str(clip), "--format", "bvh", "--out", str(out),
+                     model_cache=model_cache)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    index = json.loads((out / "index.json").read_text())
+    assert index["fps"] == pytest.approx(10.0) and index["frames"] == 40
+    files = {p.name for p in out.glob("person_*.bvh")}
+    assert {p["file"] for p in index["people"]} == files
+    for p in index["people"]:
+        frames = read_bvh((out / p["file"]).read_text()).motion.shape[0]
+        assert frames == p["last_frame"] - p["first_frame"] + 1  # one BVH frame per input frame
+        assert p["start_s"] == pytest.approx(p["first_frame"] / 10.0)
+    late = [p for p in index["people"] if p["first_frame"] > 0]
+    long = [p for p in index["people"] if p["last_frame"] - p["first_frame"] + 1 >= 30]
+    out2 = tmp_path / "bvh3s"
+    proc = run_xnect("process", str(clip), "--format", "bvh", "--out", str(out2),
+                     "--min-seconds", "3", model_cache=model_cache)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    kept = json.loads((out2 / "index.json").read_text())["people"]
+    assert {p["id"] for p in kept} == {p["id"] for p in long}
+    print(f"{len(index['people'])} people, {len(late)} start after frame 0, {len(kept)} ≥ 3 s")
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("--out", "motion.fbx"), "unknown output format '.fbx'"),
+        (("--out", "motion"), "unknown output format '(no extension)'"),
+        (("--out", "motion.bvh"), "--format bvh --out FOLDER"),
+        (("--format", "bvh", "--out", "motion.bvh"), "give a folder name"),
+    ],
+)
+def test_unknown_output_formats_are_refused(
+    model_cache: Path | None, shared_data: Path, tmp_path: Path, args: tuple[str, ...], words: str
+) -> None:
+    image = shared_data / "h36m"
+    proc = subprocess.run(
+        [*XNECT, "process", str(image), *(a if not a.startswith("motion") else str(tmp_path / a)
+                                          for a in args)],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert words in proc.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing written

@@ -16,6 +16,7 @@ averaging of the first frames).
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,23 +122,50 @@ def bvh_text(people: Sequence[TrackedPerson | None], fps: float) -> str:
     )
 
 
+INDEX_NAME = "index.json"
+
+
 def write_bvh(
-    frames: Sequence[Sequence[TrackedPerson]], fps: float, out_dir: Path | str
+    frames: Sequence[Sequence[TrackedPerson]],
+    fps: float,
+    out_dir: Path | str,
+    min_seconds: float = 0.0,
 ) -> dict[int, Path]:
-    """Tracked people of consecutive frames → ``out_dir/person_<id>.bvh`` for each id.
-    Returns id → path. Each file is written to a temporary name and renamed."""
+    """Tracked people of consecutive frames → ``out_dir/person_<id>.bvh`` for each id seen
+    for at least ``min_seconds``, and ``out_dir/index.json``: per person its file, first and
+    last frame of the input (0-based) and their times in seconds, so the files can be lined
+    up (e.g. Blender's BVH import "Start Frame" = first_frame + 1). Returns id → path. Each
+    file is written to a temporary name and renamed."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ids = sorted({p.id for f in frames for p in f})
+    seen: dict[int, list[int]] = {}
+    for i, f in enumerate(frames):
+        for p in f:
+            seen.setdefault(p.id, []).append(i)
     paths: dict[int, Path] = {}
-    for pid in ids:
+    people = []
+    for pid in sorted(seen):
+        first, last = seen[pid][0], seen[pid][-1]
+        if (last - first + 1) / fps < min_seconds:
+            continue
         seq = [next((p for p in f if p.id == pid), None) for f in frames]
         path = out / f"person_{pid}.bvh"
-        tmp = path.with_suffix(".bvh.tmp")
-        tmp.write_text(bvh_text(seq, fps))
-        tmp.replace(path)
+        _write_text(path, bvh_text(seq, fps))
         paths[pid] = path
+        people.append({
+            "id": pid, "file": path.name, "first_frame": first, "last_frame": last,
+            "start_s": round(first / fps, 4), "end_s": round(last / fps, 4),
+            "frames_seen": len(seen[pid]),
+        })  # fmt: skip
+    index = {"fps": fps, "frames": len(frames), "min_seconds": min_seconds, "people": people}
+    _write_text(out / INDEX_NAME, json.dumps(index, indent=1) + "\n")
     return paths
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 @dataclass(frozen=True)
