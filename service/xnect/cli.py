@@ -79,10 +79,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("process", help="run the pipeline on an image, a folder or a video")
     p.add_argument("input", help="image file, folder of images, or video file")
     p.add_argument("--out", default=None, help="output file (default: stdout)")
-    p.add_argument("--format", choices=["jsonl", "bvh"], default="jsonl",
-                   help="jsonl: --out FILE.jsonl (or stdout); bvh: --out FOLDER")
-    p.add_argument("--min-seconds", type=float, default=0.0,
-                   help="bvh: only people seen for at least this long")
+    p.add_argument(
+        "--format",
+        choices=["jsonl", "bvh"],
+        default="jsonl",
+        help="jsonl: --out FILE.jsonl (or stdout); bvh: --out FOLDER",
+    )
+    p.add_argument(
+        "--min-seconds",
+        type=float,
+        default=0.0,
+        help="bvh: only people seen for at least this long",
+    )
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in pixels")
     p.add_argument("--models", default="default", help="model family or folder")
     p.add_argument("--cache-dir", default=None)
@@ -101,60 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_process)
 
     p = sub.add_parser("serve", help="run the worker: HTTP/WebSocket API and zenoh bus")
-    p.add_argument(
-        "--host", default=None, help="listen address (default: $XNECT_HOST or 127.0.0.1)"
-    )
-    p.add_argument(
-        "--port", type=int, default=None, help="HTTP port (default: $XNECT_PORT or 8000)"
-    )
-    p.add_argument(
-        "--zenoh-listen",
-        action="append",
-        default=None,
-        help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument("--zenoh-connect", action="append", default=None)
-    p.add_argument("--models", default="default")
-    p.add_argument("--cache-dir", default=None)
-    p.add_argument(
-        "--api-key",
-        action="append",
-        default=None,
-        help="bearer API key (repeatable); required when --host is not loopback",
-    )
-    p.add_argument("--data-dir", default=None, help="clip uploads, results and job database")
-    p.add_argument("--worker-id", default=None, help="zenoh worker id (default: random)")
-    p.add_argument("--public-url", default=None, help="base URL clients reach this worker at")
-    p.add_argument("--max-sessions", type=int, default=None)
-    p.add_argument(
-        "--session-idle-s",
-        type=float,
-        default=None,
-        help="idle sessions expire after this many seconds",
-    )
-    p.add_argument("--max-frame-bytes", type=int, default=None)
-    p.add_argument("--max-clip-bytes", type=int, default=None)
-    p.add_argument("--inference-threads", type=int, default=None)
-    p.add_argument(
-        "--providers",
-        default=None,
-        help="ONNX Runtime execution providers in order, e.g. trt,cuda,cpu "
-        "(default: $XNECT_PROVIDERS or cpu)",
-    )
-    p.add_argument(
-        "--precision",
-        choices=["fp32", "fp16"],
-        default=None,
-        help="model precision (fp16: converted on first use; default fp32)",
-    )
-    p.add_argument(
-        "--batch-window-ms",
-        type=float,
-        default=None,
-        help="wait up to this long for other sessions' frames to batch them (0)",
-    )
-    p.add_argument("--log-format", choices=["json", "text"], default=None)
-    p.add_argument("--no-zenoh", action="store_true", help="HTTP/WebSocket only")
+    from xnect.api.serve import add_settings_arguments
+
+    add_settings_arguments(p)  # one flag per setting, generated from xnect.settings.Settings
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("bench", help="benchmarks; prints JSON figures")

@@ -19,7 +19,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import IO, TYPE_CHECKING, Any
 
 from xnect.media import InputError, iter_frames, probe
 from xnect.pipeline.schedule import PersonStream, ScheduleOptions
@@ -171,9 +171,8 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
     if args.format == "bvh":
         from xnect.tracking.bvh import write_bvh
 
-        paths = write_bvh(
-            history, info.fps or 30.0, Path(args.out), args.min_seconds  # type: ignore[arg-type]
-        )
+        people: Any = history  # the trackers' TrackedPerson lists
+        paths = write_bvh(people, info.fps or 30.0, Path(args.out), args.min_seconds)
         print(json.dumps({"bvh": {str(k): str(v) for k, v in paths.items()}}), file=sys.stderr)
     return 0
 

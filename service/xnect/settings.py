@@ -40,17 +40,19 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="XNECT_", extra="forbid")
 
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
+    host: str = Field("127.0.0.1", description="HTTP listen address (loopback unless keys)")
+    port: int = Field(8000, ge=0, le=65535, description="HTTP port")
     public_url: str | None = Field(
         None, description="base URL clients reach this worker at (default: from the request)"
     )
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="bearer API keys; required when host is not loopback"
     )
-    worker_id: str = Field(default_factory=lambda: uuid.uuid4().hex[:12])
+    worker_id: str = Field(
+        default_factory=lambda: uuid.uuid4().hex[:12], description="zenoh worker id (random)"
+    )
 
-    models: str = "default"
+    models: str = Field("default", description="'default' or a model folder of xnect train")
     inference_threads: int = Field(0, ge=0, description="ONNX Runtime threads (0: all cores)")
     providers: str = Field(
         "CPUExecutionProvider",
@@ -58,23 +60,27 @@ class Settings(BaseSettings):
         "extra); unavailable ones fall back to the CPU with a warning",
     )
     precision: str = Field("fp32", pattern="^(fp32|fp16)$", description="model precision")
-    cache_dir: Path | None = None
+    cache_dir: Path | None = Field(None, description="model cache (default: the XDG cache)")
     data_dir: Path = Field(
         default_factory=lambda: Path(platformdirs.user_data_dir("xnect")) / "worker",
         description="clip uploads, results and the SQLite job database",
     )
 
-    zenoh_enabled: bool = True
-    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=list)
-    zenoh_multicast_scouting: bool = False
+    zenoh_enabled: bool = Field(True, description="the zenoh bus (--no-zenoh: HTTP only)")
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447"
+    )
+    zenoh_connect: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="zenoh router endpoints to connect to"
+    )
+    zenoh_multicast_scouting: bool = Field(False, description="zenoh multicast discovery")
 
-    max_sessions: int = Field(16, ge=1)
+    max_sessions: int = Field(16, ge=1, description="live sessions at once")
     session_idle_s: float = Field(120.0, gt=0, description="idle sessions expire after this")
     session_queue: int = Field(2, ge=1, description="waiting frames per session before drops")
-    max_frame_bytes: int = Field(8 * 1024 * 1024, ge=1024)
-    max_width: int = Field(3840, ge=16)
-    max_height: int = Field(2160, ge=16)
+    max_frame_bytes: int = Field(8 * 1024 * 1024, ge=1024, description="largest frame, bytes")
+    max_width: int = Field(3840, ge=16, description="widest frame or clip, pixels")
+    max_height: int = Field(2160, ge=16, description="tallest frame or clip, pixels")
     max_batch: int = Field(8, ge=1, description="frames per Stage I/II call")
     batch_window_ms: float = Field(
         0.0, ge=0, le=100, description="wait this long for other sessions' frames to batch them"
@@ -86,7 +92,7 @@ class Settings(BaseSettings):
         512, ge=8, description="open HTTP/WebSocket connections before new ones get 503"
     )
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections close after, s")
-    max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024)
+    max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024, description="largest upload, bytes")
     clip_batch: int = Field(4, ge=1, description="clip frames per step between live batches")
     proposal_whole_every: int = Field(
         3, ge=1, description="frames between whole-frame person proposals of a tracked stream"
@@ -94,8 +100,10 @@ class Settings(BaseSettings):
     proposal_sweep_frames: int = Field(
         15, ge=0, description="frames over which a tracked stream sweeps the native-scale tiles"
     )
-    default_fov_deg: float = Field(DEFAULT_FOV_DEG, gt=1.0, lt=179.0)
-    log_format: str = Field("json", pattern="^(json|text)$")
+    default_fov_deg: float = Field(
+        DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
+    )
+    log_format: str = Field("json", pattern="^(json|text)$", description="json or text logs")
 
     @field_validator("api_keys", "zenoh_listen", "zenoh_connect", mode="before")
     @classmethod

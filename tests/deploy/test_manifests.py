@@ -211,3 +211,47 @@ def test_router_configs_load_in_zenoh_and_agree() -> None:
     version = importlib.metadata.version("eclipse-zenoh")
     assert image.endswith(f":{version}"), f"router image {image}, Python eclipse-zenoh {version}"
     assert docs["Service"]["spec"]["ports"][0]["port"] == 7447
+
+
+def test_every_setting_is_a_serve_flag_and_every_flag_a_setting() -> None:
+    """`xnect serve`'s flags are generated from Settings: one each way, with the field's help."""
+    import argparse
+
+    from xnect.api.serve import flag_of
+    from xnect.cli import build_parser
+    from xnect.settings import Settings
+
+    parser = build_parser()
+    serve = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[
+        "serve"
+    ]
+    dests = {a.dest for a in serve._actions if a.dest != "help"}
+    assert dests == set(Settings.model_fields)
+    for name, field in Settings.model_fields.items():
+        action = next(a for a in serve._actions if a.dest == name)
+        assert flag_of(name) in action.option_strings
+        assert field.description and field.description in (action.help or "").replace("%%", "%")
+        assert f"XNECT_{name.upper()}" in (action.help or "")
+    args = parser.parse_args(
+        [
+            "serve",
+            "--no-zenoh",
+            "--api-key",
+            "k" * 16,
+            "--api-key",
+            "j" * 16,
+            "--max-sessions",
+            "3",
+            "--batch-window-ms",
+            "2.5",
+        ]
+    )
+    from xnect.api.serve import settings_from_args
+
+    s = settings_from_args(args)
+    assert (s.zenoh_enabled, s.api_keys, s.max_sessions, s.batch_window_ms) == (
+        False,
+        ["k" * 16, "j" * 16],
+        3,
+        2.5,
+    )

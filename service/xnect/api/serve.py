@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from pydantic import ValidationError
+from pydantic_core import PydanticUndefined
 
 from xnect.settings import Settings
 
@@ -77,25 +78,54 @@ def configure_logging(fmt: str, level: int = logging.INFO) -> None:
         lg.propagate = True
 
 
+# Flags whose name is not the setting's (kept from earlier releases): setting → flag.
+FLAG_NAMES = {"api_keys": "--api-key", "zenoh_enabled": "--zenoh"}
+
+
+def flag_of(name: str) -> str:
+    """The ``xnect serve`` flag of a setting: ``max_sessions`` → ``--max-sessions``."""
+    return FLAG_NAMES.get(name, "--" + name.replace("_", "-"))
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per ``Settings`` field (name, type and help from the field; a list is a
+    repeatable flag, a bool ``--x/--no-x``). Defaults are None: a flag that is not given
+    leaves the environment (``XNECT_*``) and the field's default in charge."""
+    for name, field in Settings.model_fields.items():
+        env = f"XNECT_{name.upper()}"
+        text = field.description or name.replace("_", " ")
+        default = None if field.default_factory is not None else field.default
+        shown = "" if default in (None, PydanticUndefined) else f"; default {default!r}"
+        help_text = f"{text} (${env}{shown})".replace("%", "%%")
+        kind = field.annotation
+        origin = getattr(kind, "__origin__", None)
+        flag = flag_of(name)
+        if kind is bool:
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction,
+                                default=None, help=help_text)  # fmt: skip
+        elif origin is list or "list[" in str(kind):
+            parser.add_argument(flag, dest=name, action="append", default=None, help=help_text)
+        else:
+            parser.add_argument(flag, dest=name, default=None, type=_scalar_type(kind),
+                                help=help_text)  # fmt: skip
+
+
+def _scalar_type(kind: Any) -> Any:
+    text = str(kind)
+    if kind is int or text == "int":
+        return int
+    if kind is float or text == "float":
+        return float
+    return str
+
+
 def settings_from_args(args: argparse.Namespace) -> Settings:
     """Environment (XNECT_*) first, then every command-line option that was given."""
-    names = {
-        "host": "host", "port": "port", "zenoh_listen": "zenoh_listen",
-        "zenoh_connect": "zenoh_connect", "models": "models", "cache_dir": "cache_dir",
-        "api_key": "api_keys", "data_dir": "data_dir", "worker_id": "worker_id",
-        "public_url": "public_url", "max_sessions": "max_sessions",
-        "session_idle_s": "session_idle_s", "max_frame_bytes": "max_frame_bytes",
-        "max_clip_bytes": "max_clip_bytes", "log_format": "log_format",
-        "inference_threads": "inference_threads", "batch_window_ms": "batch_window_ms",
-        "providers": "providers", "precision": "precision",
-    }  # fmt: skip
     overrides = {
-        field: getattr(args, arg)
-        for arg, field in names.items()
-        if getattr(args, arg, None) is not None
+        name: getattr(args, name)
+        for name in Settings.model_fields
+        if getattr(args, name, None) is not None
     }
-    if getattr(args, "no_zenoh", False):
-        overrides["zenoh_enabled"] = False
     return Settings(**overrides)
 
 
