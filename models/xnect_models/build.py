@@ -22,7 +22,6 @@ import argparse
 import datetime as dt
 import hashlib
 import importlib.metadata
-import inspect
 import json
 import sys
 import time
@@ -229,7 +228,7 @@ def converter_version(converter: str) -> str:
     cheap; any edit to the converter invalidates the models it built.
     """
     base = Path(__file__).resolve().parent / "convert"
-    files = [base / f"{converter}.py", base / "__init__.py", *sorted(base.glob("_*.py"))]
+    files = [base / f"{converter}.py", base / "__init__.py"]
     h = hashlib.sha256()
     for f in files:
         if f.is_file():
@@ -395,9 +394,7 @@ def _compare(
         return dict(compare_tflite(src, onnx_path, inputs))
     from xnect_models.verify.tfjs_ref import compare_tfjs
 
-    if "cache_dir" in inspect.signature(compare_tfjs).parameters:
-        return dict(compare_tfjs(src, onnx_path, inputs, cache_dir=cache))
-    return dict(compare_tfjs(src, onnx_path, inputs))
+    return dict(compare_tfjs(src, onnx_path, inputs, cache_dir=cache))
 
 
 def judge(diffs: Mapping[str, float], spec: ModelSpec) -> tuple[dict[str, float], list[str]]:
@@ -548,7 +545,7 @@ def _build_one(
                 spec.name,
                 "failed",
                 error=f"{spec.name}: verification could not run: the reference runtime is not "
-                f"installed ({e}); install the verify extra: pip install -e '.[verify]'",
+                f"installed ({e}); reinstall the project, which depends on it: pip install -e .",
             )
         except Exception as e:
             return ModelResult(

@@ -134,7 +134,9 @@ def test_json_bodies_over_the_limit_are_413_and_not_echoed(http: httpx.Client) -
         yield b'"}'
 
     with httpx.Client(base_url=str(http.base_url), timeout=60) as fresh:
-        r = fresh.post("/v1/sessions", content=chunks(), headers={"Content-Type": "application/json"})
+        r = fresh.post(
+            "/v1/sessions", content=chunks(), headers={"Content-Type": "application/json"}
+        )
         assert r.status_code == 413, r.text[:300]
     # a bad field of 40 kB inside the limit: its value is not echoed back
     bad = '{"camera": {"width": "' + "z" * 40_000 + '", "height": 480}}'

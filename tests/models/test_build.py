@@ -335,5 +335,5 @@ def test_missing_reference_runtime_says_what_to_install(
     assert (
         f"{LITE}: verification could not run: the reference runtime is not installed" in (errors[0])
     )
-    assert "[verify]" in errors[0]
+    assert "pip install -e ." in errors[0]
     assert not (models_dir(cache) / f"{LITE}.onnx").exists()

@@ -47,7 +47,6 @@ from xnect.worker.stage3 import (
     make_tracker,
     person_stream,
     resolve_camera,
-    stage3_available,
 )
 
 log = logging.getLogger("xnect.api")
@@ -119,7 +118,7 @@ class Services:
 
     @property
     def tracker_kind(self) -> str:
-        return "stage3" if stage3_available() else "per-frame"
+        return "stage3"
 
     def create_session(self, body: SessionCreate) -> LiveSession:
         cam = body.camera

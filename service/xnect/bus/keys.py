@@ -1,4 +1,4 @@
-"""zenoh key expressions of the worker (the contract in DESIGN.md)."""
+"""zenoh key expressions of the worker (the contract listed in service/xnect/api/README.md)."""
 
 from __future__ import annotations
 

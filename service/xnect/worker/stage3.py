@@ -151,15 +151,6 @@ def tracker_options(base: Any, options: SessionOptions) -> Any:
     return dataclasses.replace(base, filter_3d=dataclasses.replace(base.filter_3d, **changes))
 
 
-def stage3_available() -> bool:
-    try:
-        import xnect.tracking.tracker
-        import xnect.tracking.wire  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonStream:
     """The Stage I/II stream state of one session or clip: the worker's proposal schedule
     with the session's overrides; a session without Stage III runs every proposal pass on
@@ -180,6 +171,6 @@ def make_tracker(
     camera: CameraSpec, ground: GroundPlane | None, options: SessionOptions
 ) -> SessionTracker:
     """One new tracker for one session or clip."""
-    if options.tracking and stage3_available():
+    if options.tracking:
         return Stage3Tracker(camera, ground, options)
     return PerFrameTracker(options.max_people)

@@ -57,12 +57,8 @@ def worker_status(services: ServicesDep) -> WorkerStatus:
 
 
 def skeleton_document() -> dict[str, Any]:
-    try:
-        from xnect.tracking.kinematics import skeleton_json
-    except ImportError:
-        from xnect.skeleton import Skeleton
+    from xnect.tracking.kinematics import skeleton_json
 
-        return Skeleton().to_json()
     doc: dict[str, Any] = skeleton_json()
     return doc
 
