@@ -181,3 +181,29 @@ def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_d
     assert found is not None, "the walker was never found"
     print(f"inside the frame at frame {entered}, found at frame {found}")
     assert found - entered < 3
+
+
+def test_a_lost_person_is_looked_for_where_it_was() -> None:
+    """The followed region that no kept person continues becomes the next plan's focus, and
+    the tiles overlapping it run besides the sweep's one."""
+    from xnect.pipeline.schedule import lost_regions
+
+    prior = np.array([[100.0, 100.0, 80.0, 0.0], [600.0, 300.0, 80.0, 0.0]])
+    kept = np.array([[110.0, 95.0, 82.0, 0.0]])
+    np.testing.assert_allclose(lost_regions(prior, kept), prior[1:])
+    assert len(lost_regions(prior, prior)) == 0 and len(lost_regions(None, kept)) == 0
+
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=30))
+    stream.next()
+    stream.update(type("P", (), {"regions": prior, "__len__": lambda self: 2})())
+    stream.next()
+    stream.update(type("P", (), {"regions": kept, "__len__": lambda self: 1})())
+    _, plan = stream.next()
+    assert plan.whole and not plan.glance and plan.focus == ((600.0, 300.0, 80.0),)
+    grid = tile_grid(1280, 720, ProposalOptions())
+    from xnect.pipeline.proposals import overlapping
+
+    near = overlapping(grid, np.array(plan.focus))
+    assert near.any() and not near.all()
+    hit = grid[near]
+    assert np.all((hit[:, 0] < 640) & (hit[:, 2] > 560) & (hit[:, 1] < 340) & (hit[:, 3] > 260))

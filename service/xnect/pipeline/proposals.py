@@ -151,6 +151,16 @@ def covered(tiles: np.ndarray, regions: np.ndarray) -> np.ndarray:
     return np.asarray(np.any(np.all(inside, axis=-1), axis=1))
 
 
+def overlapping(tiles: np.ndarray, places: np.ndarray) -> np.ndarray:
+    """(T,) bool: tile (T, 4 x0, y0, x1, y1 px) overlaps the upright square of some place
+    ((F, 3) centre x, centre y, side px)."""
+    half = places[:, 2] / 2.0
+    lo = places[:, :2] - half[:, None]
+    hi = places[:, :2] + half[:, None]
+    hit = (tiles[:, None, :2] < hi[None]) & (tiles[:, None, 2:] > lo[None])  # (T, F, 2)
+    return np.asarray(np.any(np.all(hit, axis=-1), axis=1))
+
+
 def shifted(people: MoveNetPeople, dx: float, dy: float) -> MoveNetPeople:
     """``people`` found in a tile whose top-left corner is (dx, dy) px, in frame pixels."""
     d = np.array([dx, dy], np.float32)
@@ -187,8 +197,11 @@ class PersonProposer:
             found.append(self._detect(frame_bgr, o.glance_side if plan.glance else o.whole_side))
         grid = tile_grid(w, h, o)
         chosen = np.asarray(plan.tiles(len(grid)), dtype=np.int64)
-        if plan != FULL and followed is not None and len(followed) and len(chosen):
+        if plan.sweep is not None and followed is not None and len(followed) and len(chosen):
             chosen = chosen[~covered(grid[chosen], followed)]
+        if plan.focus and len(grid):
+            near = np.flatnonzero(overlapping(grid, np.asarray(plan.focus, dtype=np.float64)))
+            chosen = np.union1d(chosen, near)
         for t in chosen:
             x0, y0, x1, y1 = (int(v) for v in grid[t])
             tile = np.ascontiguousarray(frame_bgr[y0:y1, x0:x1])

@@ -20,13 +20,16 @@ class ProposalPlan:
     (a look for people walking in, who are large when they enter); sweep: None runs every
     tile of ``tile_grid``, else this frame's index in a sweep over ``sweep_frames`` frames
     (0: no tiles), which runs at most one tile per frame: tile t with t ≡ sweep (mod P),
-    P = max(sweep_frames, tile count). ``FULL`` runs everything (a photo, a stream's first
-    frame)."""
+    P = max(sweep_frames, tile count); focus: regions (centre x, centre y, side px) where
+    someone was just lost: every tile that overlaps one also runs (small people lost between
+    sweeps are looked for where they were). ``FULL`` runs everything (a photo, a stream's
+    first frame)."""
 
     whole: bool
     glance: bool = False
     sweep: int | None = None
     sweep_frames: int = 0
+    focus: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.sweep is not None and (self.sweep < 0 or self.sweep_frames < 0):
@@ -37,7 +40,7 @@ class ProposalPlan:
     @property
     def looks(self) -> bool:
         """Whether the plan runs any pass at all."""
-        return self.whole or self.sweep is None or self.sweep_frames > 0
+        return self.whole or self.sweep is None or self.sweep_frames > 0 or bool(self.focus)
 
     def tiles(self, count: int) -> range:
         """Indices of the tiles this plan runs out of ``count``."""
@@ -99,6 +102,7 @@ class PersonStream:
     def reset(self) -> None:
         self.frame = 0
         self.lost = False
+        self.lost_at: tuple[tuple[float, float, float], ...] = ()
         self.regions: np.ndarray | None = None
 
     def next(self) -> tuple[np.ndarray | None, ProposalPlan]:
@@ -110,13 +114,29 @@ class PersonStream:
         search = self.regions is None or len(self.regions) == 0 or self.lost
         whole = search or i % o.whole_every == 0
         plan = ProposalPlan(
-            whole=whole, glance=whole and not search, sweep=i, sweep_frames=o.sweep_frames
-        )
+            whole=whole, glance=whole and not search, sweep=i, sweep_frames=o.sweep_frames,
+            focus=self.lost_at,
+        )  # fmt: skip
         return self.regions, plan
 
     def update(self, poses: FramePoses) -> None:
-        """Record this frame's people: their next-frame regions, and whether fewer people
-        remain than were followed into the frame (someone lost: look again next frame)."""
-        followed = 0 if self.regions is None else len(self.regions)
-        self.lost = len(poses) < followed
+        """Record this frame's people: their next-frame regions, and which of the people
+        followed into the frame are gone (someone lost: look again, there, next frame)."""
+        prior = self.regions
         self.regions = poses.regions if self.follow else None
+        gone = lost_regions(prior, poses.regions)
+        self.lost = len(gone) > 0 or (prior is not None and len(poses) < len(prior))
+        self.lost_at = tuple((float(r[0]), float(r[1]), float(r[2])) for r in gone)
+
+
+def lost_regions(
+    prior: np.ndarray | None, kept: np.ndarray | None, near: float = 0.5
+) -> np.ndarray:
+    """Rows of prior (Q, 4) regions with no kept region (K, 4) whose centre lies within
+    ``near`` × the prior side of theirs: the people followed into a frame and not found."""
+    if prior is None or len(prior) == 0:
+        return np.zeros((0, 4))
+    if kept is None or len(kept) == 0:
+        return np.asarray(prior)
+    d = np.linalg.norm(prior[:, None, :2] - kept[None, :, :2], axis=-1)
+    return np.asarray(prior[~(d < near * prior[:, 2:3]).any(axis=1)])
