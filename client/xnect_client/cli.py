@@ -6,6 +6,7 @@ $XNECT_API_KEY) when the server asks for one.
   xnect-client stream --video clip.mp4 --out results.jsonl
   xnect-client upload clip.mp4 --out motion.bvh               a clip to BVH (or .jsonl)
   xnect-client subscribe SESSION_ID --record session.jsonl    results from the zenoh bus
+  xnect-client people SESSION_ID --token TOKEN                 ids, time seen, root positions
   xnect-client vmc SESSION_ID --to 127.0.0.1:39539            a running session to VMC
 """
 
@@ -117,7 +118,8 @@ def cmd_stream(args: argparse.Namespace) -> int:
 
             host, port = parse_target(args.vmc)
             sender = VmcSender(client.skeleton(), host, port, person_id=args.person,
-                               mirror=args.mirror)  # fmt: skip
+                               mirror=args.mirror, hold_s=args.hold,
+                               on_switch=_report_switch)  # fmt: skip
             _log(f"VMC to {host}:{port}")
         session = client.create_session(
             camera=(w, h), fov_deg=args.fov, intrinsics=intrinsics, tracking=not args.no_track
@@ -259,6 +261,38 @@ def cmd_subscribe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_switch(new: int | None, old: int | None) -> None:
+    if old is None:
+        _log(f"VMC: following person {new} (the nearest); --person ID to pick another")
+    else:
+        _log(f"VMC: person {old} lost; now following person {new} (the nearest)")
+
+
+def cmd_people(args: argparse.Namespace) -> int:
+    """The people of a session over its next results: id, frames seen, first/last time,
+    last root position (m, camera frame) — the ids `--person` takes."""
+    seen: dict[int, dict[str, Any]] = {}
+    n = 0
+    with _client(args) as client:
+        for result in _results(args, client):
+            n += 1
+            for p in result.people:
+                if p.id is None:
+                    continue
+                row = seen.setdefault(p.id, {"frames": 0, "first_s": result.timestamp_us / 1e6})
+                row["frames"] += 1
+                row["last_s"] = result.timestamp_us / 1e6
+                row["root"] = p.root_position
+            if n >= args.frames:
+                break
+    print(f"{'id':>4} {'frames':>6} {'first s':>9} {'last s':>9}  root position (m)")
+    for pid, row in sorted(seen.items()):
+        root = "" if row["root"] is None else ", ".join(f"{v:+.2f}" for v in row["root"])
+        print(f"{pid:>4} {row['frames']:>6} {row['first_s']:>9.2f} {row['last_s']:>9.2f}  {root}")
+    _log(f"{len(seen)} people over {n} results")
+    return 0
+
+
 def cmd_vmc(args: argparse.Namespace) -> int:
     from xnect_client.vmc import VmcSender, parse_target
 
@@ -267,7 +301,8 @@ def cmd_vmc(args: argparse.Namespace) -> int:
     with _client(args) as client:
         skeleton = client.skeleton()
         with VmcSender(skeleton, host, port, person_id=args.person, mirror=args.mirror,
-                       root_translation=not args.no_root_translation) as sender:  # fmt: skip
+                       root_translation=not args.no_root_translation, hold_s=args.hold,
+                       on_switch=_report_switch) as sender:  # fmt: skip
             _log(f"session {args.session_id} to VMC {host}:{port}")
             try:
                 for result in _results(args, client):
@@ -320,6 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vmc", default=None, metavar="HOST:PORT", help="also send to a VMC receiver")
     p.add_argument("--person", type=int, default=None, help="VMC: person id (default nearest)")
     p.add_argument("--mirror", action="store_true", help="VMC: mirror the avatar")
+    p.add_argument(
+        "--hold",
+        type=float,
+        default=2.0,
+        help="VMC: keep the followed person through gaps this long, s (2)",
+    )
     p.add_argument("--fov", type=float, default=None, help="horizontal field of view, degrees")
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in pixels")
     p.add_argument("--no-track", action="store_true", help="per-frame poses (no Stage III)")
@@ -337,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, func, text in (
         ("subscribe", cmd_subscribe, "print (and record) a session's results"),
+        ("people", cmd_people, "list a session's people: ids (for --person), time seen, root"),
         ("vmc", cmd_vmc, "send a session's person to a VMC receiver (VSeeFace, EVMC4U, ...)"),
     ):
         p = sub.add_parser(name, parents=[common], help=text)
@@ -357,10 +399,18 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "subscribe":
             p.add_argument("--record", default=None, metavar="FILE", help="JSON lines file")
             p.add_argument("--quiet", action="store_true", help="do not print results")
+        elif name == "people":
+            p.set_defaults(frames=30)
         else:
             p.add_argument("--to", default="127.0.0.1:39539", metavar="HOST:PORT")
             p.add_argument("--person", type=int, default=None, help="person id (default nearest)")
             p.add_argument("--mirror", action="store_true", help="mirror the avatar")
+            p.add_argument(
+                "--hold",
+                type=float,
+                default=2.0,
+                help="keep the followed person through gaps this long, s (2)",
+            )
             p.add_argument("--no-root-translation", action="store_true",
                            help="keep the avatar's root at the origin")  # fmt: skip
         p.set_defaults(func=func)

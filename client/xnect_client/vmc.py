@@ -50,7 +50,7 @@ the origin, so a person 3 m away stands at Z = -3); otherwise the root stays at 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -229,10 +229,19 @@ def person_to_vmc(
 
 @dataclass
 class PersonSelector:
-    """Picks one person per frame: a fixed id, or the nearest one, kept while it stays."""
+    """Picks one person per frame: a fixed id, or the nearest one, held while it is tracked.
+
+    The held person is kept through gaps: while it has been unseen for at most ``hold_s``
+    seconds (capture time) the selector answers None (the avatar shows "tracking lost")
+    instead of jumping to someone else; after that the nearest person is taken and
+    ``on_switch(new_id, old_id)`` is called.
+    """
 
     person_id: int | None = None
+    hold_s: float = 2.0
+    on_switch: Callable[[int | None, int | None], None] | None = None
     _locked: int | None = field(default=None, init=False)
+    _seen_us: int = field(default=0, init=False)
 
     def reset(self) -> None:
         self._locked = None
@@ -244,12 +253,17 @@ class PersonSelector:
         if self._locked is not None:
             same = next((p for p in people if p.id == self._locked), None)
             if same is not None:
+                self._seen_us = result.timestamp_us
                 return same
+            if (result.timestamp_us - self._seen_us) * 1e-6 <= self.hold_s:
+                return None
         if not people:
-            self._locked = None
             return None
         nearest = min(people, key=_distance)
-        self._locked = nearest.id
+        old, self._locked = self._locked, nearest.id
+        self._seen_us = result.timestamp_us
+        if self.on_switch is not None:
+            self.on_switch(nearest.id, old)
         return nearest
 
 
@@ -308,11 +322,15 @@ class VmcSender:
         mirror: bool = False,
         camera_position: Sequence[float] = (0.0, 1.2, 0.0),
         root_translation: bool = True,
+        hold_s: float = 2.0,
+        on_switch: Callable[[int | None, int | None], None] | None = None,
     ) -> None:
+        """hold_s / on_switch: see `PersonSelector` (the nearest person is held through gaps
+        of up to hold_s seconds; each switch is reported)."""
         if not 0 < port < 65536:
             raise ValueError(f"VMC port {port}: expected 1..65535")
         self.bones = BoneMap.from_skeleton(skeleton, mirror=mirror)
-        self.selector = PersonSelector(person_id)
+        self.selector = PersonSelector(person_id, hold_s, on_switch)
         self.camera_position = tuple(float(v) for v in camera_position)
         self.root_translation = root_translation
         self._udp = UDPClient(host, port)

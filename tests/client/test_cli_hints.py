@@ -51,3 +51,30 @@ def test_vmc_without_zenoh_says_to_use_the_token(server: Any) -> None:
     assert done.returncode == 2, done.stderr
     assert "--token" in done.stderr and "--zenoh-listen" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_people_lists_the_ids_a_user_can_pick(server: Any, vtest_avi: Path) -> None:
+    import time
+
+    from live_server import video_frames
+    from xnect_client import Client
+
+    frames = video_frames(vtest_avi, 6)
+    with Client(server.url) as client, client.create_session(camera=(768, 576)) as session:
+        e = dict(os.environ, PYTHONPATH=str(REPO / "client"))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "xnect_client.cli", "people", session.id, "--url", server.url,
+             "--token", session.token or "", "--frames", "4"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e,
+        )  # fmt: skip
+        time.sleep(2.0)  # the watcher connects
+        for f in frames:
+            session.send(f)
+            session.next_result(timeout=120)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    lines = out.splitlines()
+    assert lines[0].split()[:2] == ["id", "frames"]
+    rows = [line.split() for line in lines[1:]]
+    assert rows and all(r[0].isdigit() and int(r[1]) >= 1 for r in rows)
+    assert "people over 4 results" in err

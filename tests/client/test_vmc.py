@@ -253,3 +253,29 @@ def test_parse_target(text: str, expected: tuple[str, int]) -> None:
 def test_parse_target_rejects(text: str) -> None:
     with pytest.raises(ValueError, match="VMC target"):
         parse_target(text)
+
+
+def test_the_followed_person_is_held_through_gaps_and_switches_are_reported() -> None:
+    """Person 1 (nearest) is followed; it vanishes for 1 s (None: tracking lost, no jump to
+    person 4), then for 3 s: after the 2 s hold the selector switches to person 4, once, and
+    says so."""
+    from xnect_client.vmc import PersonSelector
+
+    one = make_person(pose_theta(), pid=1)
+    one.root_position = [0.0, 0.0, 2.0]
+    four = make_person(pose_theta(), pid=4)
+    four.root_position = [3.0, 0.0, 9.0]
+    switches: list[tuple[int | None, int | None]] = []
+    sel = PersonSelector(hold_s=2.0, on_switch=lambda new, old: switches.append((new, old)))
+
+    def frame(t_s: float, people: list[Any]) -> FrameResult:
+        return FrameResult(frame=0, timestamp_us=round(t_s * 1e6), width=640, height=480,
+                           people=people)  # fmt: skip
+
+    chosen = [sel.choose(frame(t, [one, four])) for t in (0.0, 0.1)]
+    assert [p.id for p in chosen if p] == [1, 1]
+    assert [sel.choose(frame(0.1 + k * 0.1, [four])) for k in range(1, 11)] == [None] * 10
+    assert sel.choose(frame(1.2, [one, four])).id == 1  # back within the hold
+    gap = [sel.choose(frame(1.2 + k * 0.5, [four])) for k in range(1, 7)]  # 0.5 … 3.0 s
+    assert [p.id if p else None for p in gap] == [None, None, None, None, 4, 4]
+    assert switches == [(1, None), (4, 1)]
