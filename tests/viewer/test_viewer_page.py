@@ -111,6 +111,15 @@ def test_viewer_draws_a_live_session(
                 coloured = skeleton_pixels(canvas)
                 if coloured > 300:
                     break
+            # everyone on screen (vtest's walkers are 5-15 m away), and distinct colours
+            visible = page.wait_for_function(
+                "() => { const v = window.xnectViewer.visibleJoints();"
+                " return v.total > 0 ? v : null; }", timeout=60_000,
+            ).json_value()  # fmt: skip
+            page.screenshot(path=str(tmp_path / "viewer_people.png"))
+            palette = page.evaluate(
+                "() => [...Array(40).keys()].map((i) => window.xnectViewer.colorOf(i))"
+            )
             listed = page.locator("#sessions li").all_inner_texts()
             state = page.locator("#state").inner_text()
             before = page.evaluate("window.xnectViewer.camera.position.toArray()")
@@ -135,8 +144,11 @@ def test_viewer_draws_a_live_session(
     if keep:
         Path(keep).mkdir(parents=True, exist_ok=True)
         shutil.copy(shot, Path(keep) / "viewer.png")
+        shutil.copy(tmp_path / "viewer_people.png", Path(keep) / "viewer_people.png")
     assert not [c for c in console if c.startswith(("pageerror", "error"))], console
     assert state == "live"
+    assert visible["inside"] == visible["total"] > 0, visible
+    assert len(set(palette)) == 40 and palette[14] != palette[22]
     assert any(session.id in text for text in listed), listed  # type: ignore[attr-defined]
     assert ids != "–"
     # The orbit camera turned with the drag.

@@ -11,10 +11,13 @@ const params = new URLSearchParams(location.search);
 const apiKey = params.get("api_key");
 const $ = (id) => document.getElementById(id);
 const api = (path) => new URL(path, document.baseURI);
-const COLORS = [0x4cc9f0, 0xf72585, 0xb5e48c, 0xffb703, 0x9d4edd, 0xff6b35, 0x06d6a0, 0xef476f];
-
+// One colour per id: hues a golden angle apart (no two nearby ids share a colour; ids 24
+// apart differ in lightness too), so a crowd of 20+ stays apart.
 function colorOf(id, index) {
-  return COLORS[(id ?? index) % COLORS.length >>> 0];
+  const n = Math.abs(id ?? index) >>> 0;
+  const hue = ((n * 137.508) % 360) / 360;
+  const light = Math.floor(n / 24) % 2 ? 0.5 : 0.62;
+  return new THREE.Color().setHSL(hue, 0.75, light).getHex();
 }
 
 async function getJSON(path) {
@@ -66,6 +69,8 @@ function resize() {
   const w = container.clientWidth, h = container.clientHeight;
   renderer.setSize(w, h);
   camera.aspect = w / Math.max(h, 1);
+  // The 2D inset covers the bottom right: centre the 3D view up and to the left of it.
+  camera.setViewOffset(w, h, 0.14 * w, 0.12 * h, w, h);
   camera.updateProjectionMatrix();
 }
 window.addEventListener("resize", resize);
@@ -133,27 +138,50 @@ let follow = true;
 let framed = false;
 controls.addEventListener("start", () => { follow = false; });
 
+// Frame every person: the view looks at the centre of the sphere around all joints, from
+// far enough for the sphere to fit the field of view (and glides there as people move).
 function frameView(result) {
   if (result.people.length === 0 || (!follow && framed)) return;
-  const c = new THREE.Vector3();
+  const all = [];
   let floor = Infinity;
   result.people.forEach((p, i) => {
-    const pts = placed(p, i, result);
-    c.add(pts[0]);
-    for (const q of pts) floor = Math.min(floor, q.y);
+    for (const q of placed(p, i, result)) { all.push(q); floor = Math.min(floor, q.y); }
   });
-  c.divideScalar(result.people.length);
+  const sphere = new THREE.Sphere().setFromPoints(all);
+  const fov = THREE.MathUtils.degToRad(Math.min(camera.fov, camera.fov * camera.aspect));
+  const dist = Math.max(sphere.radius, 0.8) / Math.sin(fov / 2) * 1.15;
+  const dir = new THREE.Vector3(0.45, 0.3, 0.85).normalize();
+  const goal = sphere.center.clone().addScaledVector(dir, dist);
+  camera.far = Math.max(100, dist + 4 * sphere.radius);
+  camera.updateProjectionMatrix();
   if (!framed) {
-    controls.target.copy(c);
-    camera.position.set(c.x + 1.8, c.y + 1.2, c.z + 3.2);
+    controls.target.copy(sphere.center);
+    camera.position.copy(goal);
     framed = true;
   } else {
-    const step = c.clone().sub(controls.target).multiplyScalar(0.2);
-    controls.target.add(step);
-    camera.position.add(step);
+    controls.target.lerp(sphere.center, 0.2);
+    camera.position.lerp(goal, 0.2);
   }
   grid.position.set(controls.target.x, floor, controls.target.z);
   controls.update();
+}
+
+// Drawn joints inside the 3D view and in all ({inside, total}; inside == total: everyone is
+// on screen).
+function visibleJoints() {
+  camera.updateMatrixWorld();
+  const frustum = new THREE.Frustum().setFromProjectionMatrix(
+    new THREE.Matrix4().multiplyMatrices(camera.projectionMatrix, camera.matrixWorldInverse));
+  let inside = 0, total = 0;
+  const p = new THREE.Vector3(), m = new THREE.Matrix4();
+  people.traverse((o) => {
+    if (!o.isInstancedMesh) return;
+    for (let i = 0; i < o.count; i++) {
+      o.getMatrixAt(i, m); p.setFromMatrixPosition(m); total++;
+      if (frustum.containsPoint(p)) inside++;
+    }
+  });
+  return { inside, total };
 }
 
 // ---- 2D overlay ----------------------------------------------------------------------------
@@ -291,7 +319,9 @@ $("connect").addEventListener("click", connect);
 $("refresh").addEventListener("click", listSessions);
 $("session-id").value = params.get("session") ?? "";
 $("session-token").value = params.get("token") ?? "";
-window.xnectViewer = { counts: () => ({ ...counts }), scene, camera, controls, people };
+window.xnectViewer = {
+  counts: () => ({ ...counts }), scene, camera, controls, people, colorOf, visibleJoints,
+};
 animate();
 try {
   await loadSkeleton();
