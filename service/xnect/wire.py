@@ -62,8 +62,9 @@ class FrameResult(BaseModel):
     )
 
 
-def _round(a: np.ndarray, nd: int) -> list[Any]:
-    out: list[Any] = np.round(a.astype(np.float64), nd).tolist()
+def rounded(a: np.ndarray | Any, nd: int) -> list[Any]:
+    """An array as nested lists of Python floats rounded to ``nd`` decimals (one C call)."""
+    out: list[Any] = np.round(np.asarray(a, np.float64), nd).tolist()
     return out
 
 
@@ -73,9 +74,9 @@ def people_from_poses(poses: FramePoses) -> list[PersonResult]:
         PersonResult(
             id=None,
             score=round(float(poses.scores[p]), 4),
-            joints_2d=_round(poses.joints_2d[p], 2),
-            confidence=_round(poses.confidence[p], 4),
-            joints_3d=_round(poses.joints_3d[p], 4),
+            joints_2d=rounded(poses.joints_2d[p], 2),
+            confidence=rounded(poses.confidence[p], 4),
+            joints_3d=rounded(poses.joints_3d[p], 4),
             root_relative=True,
         )
         for p in range(len(poses))

@@ -5,16 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from xnect.tracking.tracker import TrackedPerson
-from xnect.wire import PersonResult
-
-
-def _list1(a: np.ndarray, nd: int) -> list[float]:
-    return [float(v) for v in np.round(np.asarray(a, np.float64).reshape(-1), nd)]
-
-
-def _list2(a: np.ndarray, nd: int) -> list[list[float]]:
-    arr = np.round(np.asarray(a, np.float64), nd)
-    return [[float(v) for v in row] for row in arr]
+from xnect.wire import PersonResult, rounded
 
 
 def tracked_to_wire(person: TrackedPerson) -> PersonResult:
@@ -26,12 +17,12 @@ def tracked_to_wire(person: TrackedPerson) -> PersonResult:
     return PersonResult(
         id=int(person.id),
         score=round(float(person.score), 4),
-        joints_2d=_list2(person.joints_2d, 2),
-        confidence=_list1(person.confidence, 4),
-        joints_3d=_list2(person.joints_3d, 5),
+        joints_2d=rounded(person.joints_2d, 2),
+        confidence=rounded(np.ravel(person.confidence), 4),
+        joints_3d=rounded(person.joints_3d, 5),
         root_relative=False,
-        rotations=_list2(q, 6),
-        root_position=_list1(person.root_position, 5),
-        dofs=_list1(person.dofs, 6),
+        rotations=rounded(q, 6),
+        root_position=rounded(np.ravel(person.root_position), 5),
+        dofs=rounded(np.ravel(person.dofs), 6),
         tracking_state=[int(v) for v in person.tracking_state],
     )
