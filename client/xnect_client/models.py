@@ -99,6 +99,8 @@ class SessionOptions(_Wire):
     max_people: int | None = None
     filter_min_cutoff: float | None = None
     filter_beta: float | None = None
+    proposal_whole_every: int | None = None
+    proposal_sweep_frames: int | None = None
 
 
 class SessionCreate(_Wire):
