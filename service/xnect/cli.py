@@ -34,7 +34,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from xnect.bench import main as bench_main
+    from xnect_bench.runtime import main as bench_main
 
     return bench_main(args)
 
@@ -138,6 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-window-ms", type=float, default=None)
     p.add_argument("--no-mediapipe", action="store_true", help="all: leave MediaPipe out")
     p.add_argument("--out", default=None, help="also write the JSON to this file")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="shared test data folder (default: $XNECT_SHARED_DATA or ../shared/data)",
+    )
     p.set_defaults(func=_cmd_bench)
 
     train = sub.add_parser("train", help="train the native XNect networks (needs the train extra)")

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("torch", reason="the native benchmarks export the networks with torch")
 
-from xnect_models.native.bench import bench_people, grid_of_people
+from xnect_bench.native import bench_people, grid_of_people
 
 
 def test_grid_of_people_fits_the_input() -> None:

@@ -9,5 +9,5 @@ Public API:
 - ``fitting``: ``FitProblem``, ``FitWeights``, ``fit``, ``initialise``.
 - ``one_euro.OneEuroFilter``; ``identity`` (histograms, distances, Hungarian ``assign``).
 - ``bvh.write_bvh(frames, fps, out_dir)``, ``bvh.read_bvh``; ``wire.tracked_to_wire``.
-- ``bench.run(people, frames)`` / ``bench.main(args)`` for ``xnect bench stage3``.
+- ``xnect bench stage3`` lives in ``bench/xnect_bench/stage3.py`` (beside the library).
 """

@@ -9,10 +9,10 @@
   of real people (Human3.6M subjects and COCO people cropped by their boxes).
 - ``mediapipe``: MediaPipe's own BlazePose-full pipeline (``mediapipe==0.10.14``,
   ``solutions.pose``, model_complexity=1) against ours on the same single-person frames,
-  interleaved in one run (see `xnect.bench_mediapipe`: it runs in its own venv).
+  interleaved in one run (see `xnect_bench.mediapipe_runner`: it runs in its own venv).
 - ``sessions``: aggregate throughput of 1/2/4/8 concurrent sessions through a real
   ``xnect serve`` (uvicorn on 127.0.0.1, WebSocket clients of the SDK).
-- ``stage3``: Stage III alone (`xnect.tracking.bench`).
+- ``stage3``: Stage III alone (`xnect_bench.stage3`).
 - ``all``: people + mediapipe + sessions, with the key ratios and peak memory.
 """
 
@@ -31,18 +31,17 @@ from typing import Any
 
 import cv2
 import numpy as np
-
 from xnect.media import read_image
 from xnect.pipeline.types import PoseEstimator, StageTimings
 
 OPENCV_SAMPLES = Path("/usr/share/doc/opencv-doc/examples/data")
 
 
-def shared_data_dir() -> Path | None:
-    env = os.environ.get("XNECT_SHARED_DATA")
-    candidates = [Path(env)] if env else []
-    candidates.append(Path(__file__).resolve().parents[3] / "shared" / "data")
-    candidates.append(Path.cwd().parent / "shared" / "data")
+def shared_data_dir(given: str | None = None) -> Path | None:
+    """The shared test data: ``--data``, else ``$XNECT_SHARED_DATA``, else ``../shared/data``
+    from the working folder (the repository root, as `make` runs)."""
+    env = given or os.environ.get("XNECT_SHARED_DATA")
+    candidates = [Path(env)] if env else [Path.cwd().parent / "shared" / "data"]
     return next((c for c in candidates if c.is_dir()), None)
 
 
@@ -142,7 +141,7 @@ def bench_pipeline(args: argparse.Namespace) -> dict[str, Any]:
     estimator = load_default_estimator(_cache(args), estimator_options(args))
     load_s = time.perf_counter() - t0
     scenes: dict[str, list[np.ndarray]] = {}
-    data = shared_data_dir()
+    data = shared_data_dir(getattr(args, "data", None))
     if data is not None:
         singles = single_person_frames(data)
         scenes["1_person_640x480"] = singles
@@ -387,7 +386,7 @@ def run_people(
 
 
 def bench_people(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
-    data = shared_data_dir()
+    data = shared_data_dir(getattr(args, "data", None))
     if data is None:
         raise SystemExit("xnect bench people: ../shared/data not found (set XNECT_SHARED_DATA)")
     if estimator is None:
@@ -397,7 +396,6 @@ def bench_people(args: argparse.Namespace, estimator: Any = None) -> dict[str, A
     counts = parse_counts(getattr(args, "people", None) or "1-10")
     scenes = people_scenes(data, counts)
     import zenoh
-
     from xnect.bus.zenoh_bus import make_config
 
     with zenoh.open(make_config()) as zs:
@@ -454,7 +452,7 @@ def run_mediapipe(
     """MediaPipe Pose (BlazePose full, video mode) on the frames, in the bench venv."""
     import tempfile
 
-    script = Path(__file__).with_name("bench_mediapipe.py")
+    script = Path(__file__).with_name("mediapipe_runner.py")
     with tempfile.TemporaryDirectory() as tmp:
         npy = Path(tmp) / "frames.npy"
         np.save(npy, np.stack(frames))
@@ -550,7 +548,7 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
     pipeline on the same 640×480 frames of a real person panned and zoomed smoothly: ours,
     MediaPipe, ours again (a change of load hits both). The ratio counts only when MediaPipe
     kept the person in ≥ 95 % of the frames (it must do the same work)."""
-    data = shared_data_dir()
+    data = shared_data_dir(getattr(args, "data", None))
     if data is None:
         raise SystemExit("xnect bench mediapipe: ../shared/data not found")
     if estimator is None:
@@ -594,7 +592,7 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
     from xnect.evaluation import match_greedy, oks
     from xnect.skeleton import COCO_INDEX
 
-    data = shared_data_dir()
+    data = shared_data_dir(getattr(args, "data", None))
     if data is None:
         raise SystemExit("xnect bench crowd: ../shared/data not found")
     tool = data.parent / "tools" / "crowd_scene.py"
@@ -783,7 +781,7 @@ def stream_sessions(
 def bench_sessions(args: argparse.Namespace) -> dict[str, Any]:
     import tempfile
 
-    data = shared_data_dir()
+    data = shared_data_dir(getattr(args, "data", None))
     if data is None:
         raise SystemExit("xnect bench sessions: ../shared/data not found")
     frame = single_person_frames(data)[0]
@@ -877,7 +875,7 @@ def bench_all(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def bench_stage3(args: argparse.Namespace) -> dict[str, Any]:
-    from xnect.tracking.bench import run
+    from xnect_bench.stage3 import run
 
     people = parse_counts(getattr(args, "people", None) or "10")[-1]
     return run(people=people, frames=max(args.frames, 10))
@@ -885,7 +883,7 @@ def bench_stage3(args: argparse.Namespace) -> dict[str, Any]:
 
 def _native(name: str) -> Any:
     def run(args: argparse.Namespace) -> dict[str, Any]:
-        from xnect_models.native import bench as native
+        from xnect_bench import native
 
         result: dict[str, Any] = getattr(native, name)(args)
         return result

@@ -1,7 +1,7 @@
 """MediaPipe's own BlazePose-full pipeline on saved frames; prints one JSON line.
 
 Runs in the bench venv (``<cache>/bench-venv``, ``mediapipe==0.10.14``), not in the main
-venv, and imports nothing of xnect: ``python bench_mediapipe.py FRAMES.npy --repeats N``.
+venv, and imports nothing of xnect: ``python mediapipe_runner.py FRAMES.npy --repeats N``.
 FRAMES.npy: (T, H, W, 3) uint8 BGR. ``mediapipe.solutions.pose.Pose`` with
 model_complexity=1 (BlazePose GHUM full), video mode (its detector runs when tracking is lost,
 as in a live stream); each frame is converted BGR → RGB inside the timed part, as any caller

@@ -10,7 +10,6 @@ import json
 
 import cv2
 import numpy as np
-
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from xnect.tracking.camera import Camera

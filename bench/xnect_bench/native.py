@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 from xnect.pipeline.association import associate, stage2_input
-
 from xnect_models.native.joints import JointTree
 
 INPUT_HW = (320, 512)
@@ -126,7 +125,6 @@ def bench_people(args: argparse.Namespace) -> dict[str, Any]:
     """Per-frame time of the native pipeline with 1 vs 10 people (see the module docstring)."""
     import cv2
     from xnect.pipeline.native import letterbox_input, load_native_estimator
-
     from xnect_models.native.targets import render_targets
 
     repeats = max(3, int(getattr(args, "frames", 30) or 30))
@@ -148,7 +146,6 @@ def bench_people(args: argparse.Namespace) -> dict[str, Any]:
         if model_dir is None:
             import torch
             from xnect.skeleton import JOINT_NAMES
-
             from xnect_models.native.export import write_model_dir
             from xnect_models.native.nets import Stage1Net, Stage2Net
 
