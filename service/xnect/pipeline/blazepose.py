@@ -359,7 +359,13 @@ class BlazePoseLandmarker:
 
     LD_3D, POSE_FLAG, WORLD_3D = "Identity", "Identity_1", "Identity_4"
 
-    def __init__(self, session: ort.InferenceSession) -> None:
+    def __init__(self, session: ort.InferenceSession, chunk: int = 16) -> None:
+        """chunk: crops per ONNX call at most; the runtime's memory arena keeps the peak of
+        the largest batch it ever ran, so an unbounded batch (8 frames of a crowd) would
+        hold hundreds of MB for good (a larger batch gains nothing on a CPU)."""
+        if chunk < 1:
+            raise ValueError(f"chunk: expected ≥ 1, got {chunk}")
+        self.chunk = chunk
         inputs = session.get_inputs()
         outputs = {o.name for o in session.get_outputs()}
         missing = {self.LD_3D, self.POSE_FLAG, self.WORLD_3D} - outputs
@@ -374,7 +380,7 @@ class BlazePoseLandmarker:
     def run(self, crops: np.ndarray, affines: np.ndarray) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.
 
-        One ONNX call for all P crops (none for P = 0).
+        One ONNX call per ``chunk`` crops (none for P = 0).
         """
         _check("crops", crops, (None, CROP_SIZE, CROP_SIZE, 3))
         _check("affines", affines, (crops.shape[0], 2, 3))
@@ -386,10 +392,14 @@ class BlazePoseLandmarker:
                 np.zeros((0, 1)),
                 np.zeros((0, 2, 3)),
             )
-        ld, flag, world = self.session.run(
-            [self.LD_3D, self.POSE_FLAG, self.WORLD_3D],
-            {self.input_name: np.ascontiguousarray(crops, dtype=np.float32)},
-        )
+        outs = [
+            self.session.run(
+                [self.LD_3D, self.POSE_FLAG, self.WORLD_3D],
+                {self.input_name: np.ascontiguousarray(crops[i : i + self.chunk], np.float32)},
+            )
+            for i in range(0, p, self.chunk)
+        ]
+        ld, flag, world = (np.concatenate([o[k] for o in outs]) for k in range(3))
         return decode_landmarks(ld, world, flag, affines)
 
 
