@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import hmac
+import secrets
 
 # Sequence numbers and timestamps travel as msgpack/JSON integers; beyond signed 64 bits
 # msgpack cannot write them back to the readers of a session.
 MAX_INT64 = (1 << 63) - 1
+
+
+def new_token() -> str:
+    """A URL-safe random token (32 characters, 192 bits) that does not start with '-', so it
+    can follow a command-line flag (``--token TOKEN``) as it is."""
+    while True:
+        token = secrets.token_urlsafe(24)
+        if not token.startswith("-"):
+            return token
 
 
 def same_secret(given: str | None, expected: str) -> bool:

@@ -64,7 +64,7 @@ def test_people_lists_the_ids_a_user_can_pick(server: Any, vtest_avi: Path) -> N
         e = dict(os.environ, PYTHONPATH=str(REPO / "client"))
         proc = subprocess.Popen(
             [sys.executable, "-m", "xnect_client.cli", "people", session.id, "--url", server.url,
-             "--token", session.token or "", "--frames", "4"],
+             f"--token={session.token}", "--frames", "4"],  # a token may start with '-'
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e,
         )  # fmt: skip
         time.sleep(2.0)  # the watcher connects

@@ -221,7 +221,7 @@ def test_cli_vmc_forwards_a_live_session(server: LiveServer, frames: list[np.nda
         with Client(server.url) as client, client.create_session(camera=(w, h)) as session:
             code: list[int] = []
             vmc = threading.Thread(target=lambda: code.append(cli_main([
-                "--url", server.url, "vmc", session.id, "--token", str(session.token),
+                "--url", server.url, "vmc", session.id, f"--token={session.token}",
                 "--to", f"127.0.0.1:{osc.server_address[1]}", "--frames", "10"])))  # fmt: skip
             vmc.start()
             feed_until(session, frames, vmc)

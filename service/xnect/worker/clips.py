@@ -29,6 +29,7 @@ import numpy as np
 
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import PoseEstimator, StageTimings
+from xnect.security import new_token
 from xnect.wire import CameraIn, ClipState, FrameResult, SessionOptions
 from xnect.worker.metrics import Metrics
 from xnect.worker.registry import now_us
@@ -196,7 +197,7 @@ class ClipStore:
                 " frames_total, camera, options, created_us, updated_us)"
                 " VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
-                    clip_id, secrets.token_urlsafe(24), filename, size, info.width, info.height,
+                    clip_id, new_token(), filename, size, info.width, info.height,
                     info.fps, info.frame_count, camera.model_dump_json(),
                     options.model_dump_json(), t, t,
                 ),

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 
 from xnect.pipeline.schedule import PersonStream
-from xnect.security import same_secret
+from xnect.security import new_token, same_secret
 from xnect.wire import FrameResult, GroundPlane, SessionOptions, StreamError
 from xnect.worker.metrics import Metrics
 from xnect.worker.stage3 import CameraSpec, SessionTracker
@@ -211,7 +211,7 @@ class SessionRegistry:
                 )
             sid = secrets.token_hex(8)
             session = LiveSession(
-                sid, secrets.token_urlsafe(24), camera, ground_plane, options, tracker,
+                sid, new_token(), camera, ground_plane, options, tracker,
                 self.queue_len, stream,
             )  # fmt: skip
             self._sessions[sid] = session
