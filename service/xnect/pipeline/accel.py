@@ -89,16 +89,19 @@ def provider_options(
     return out
 
 
-def session_options(threads: int = 0, spinning: bool = False) -> ort.SessionOptions:
+def session_options(
+    threads: int = 0, spinning: bool = False, mem_pattern: bool = False
+) -> ort.SessionOptions:
     """Sequential execution, one inter-op thread, `threads` intra-op threads (0: one per core)
     and, by default, no spin-waiting: the pipeline's sessions run one after the other and
     share the cores with Stage III, the web server and zenoh, where spinning threads only
     steal the time the next stage needs.
 
-    Memory patterns are off: ONNX Runtime keeps one planned pattern per input shape, and the
-    proposal tiles, the whole frame and the landmark batches come in many shapes, so a long
-    multi-session run grew without bound (`bench/soak.py`: +31 % RSS in 30 s with them, flat
-    over 2 minutes without; the CPU arena stays on and plateaus)."""
+    Memory patterns (``mem_pattern``) are off unless asked for: ONNX Runtime keeps one
+    planned pattern per input shape, and MoveNet's inputs (tiles, whole frames of every
+    stream's size) come in many shapes, so a long multi-session run grew without bound
+    (`bench/soak.py`: +31 % RSS in 30 s with them). A model with few input shapes (the
+    landmark batches of at most 16 crops) keeps them: about 6 % faster."""
     if threads < 0:
         raise ValueError(f"threads: expected 0 (one per core) or more, got {threads}")
     so = ort.SessionOptions()
@@ -107,7 +110,7 @@ def session_options(threads: int = 0, spinning: bool = False) -> ort.SessionOpti
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.enable_mem_pattern = False
+    so.enable_mem_pattern = mem_pattern
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "1" if spinning else "0")
     return so

@@ -67,5 +67,6 @@ def load_default_estimator(
 
         paths = {name: ensure_fp16(path) for name, path in paths.items()}
     detector = MoveNetMultiPose(make_session(paths["movenet_multipose"], opts))
-    landmarker = BlazePoseLandmarker(make_session(paths[f"blazepose_{opts.landmarks}"], opts))
+    landmarks = make_session(paths[f"blazepose_{opts.landmarks}"], opts, fixed_shapes=True)
+    landmarker = BlazePoseLandmarker(landmarks)  # ≤ 16 crops a call: ≤ 16 input shapes
     return DefaultEstimator(PersonProposer(detector, opts.proposals), landmarker, opts)

@@ -70,10 +70,13 @@ class EstimatorOptions:
             raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
 
-def make_session(path: Path, options: EstimatorOptions) -> ort.InferenceSession:
+def make_session(
+    path: Path, options: EstimatorOptions, fixed_shapes: bool = False
+) -> ort.InferenceSession:
     """A session on the first available provider of ``options.providers`` (CPU fallback is
-    logged), without spin-waiting threads; on a GPU its ``run`` goes through an I/O binding."""
-    so = session_options(options.threads)
+    logged), without spin-waiting threads; on a GPU its ``run`` goes through an I/O binding.
+    fixed_shapes: the model sees few input shapes (memory patterns on, see ``accel``)."""
+    so = session_options(options.threads, mem_pattern=fixed_shapes)
     providers = select_providers(options.providers)
     opts = provider_options(providers, path.parent, fp16=options.precision == "fp16")
     session = ort.InferenceSession(
