@@ -11,6 +11,7 @@ Runs in about a minute; nothing leaves 127.0.0.1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -21,13 +22,14 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import httpx
 import msgpack
+import numpy as np
 from websockets.sync.client import connect
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,6 +47,45 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+@contextlib.contextmanager
+def worker(*extra: str) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """A real `xnect serve` on a free loopback port (no zenoh, its own data folder), ready;
+    yields its URL and process, then stops it (SIGINT) and removes the folder."""
+    port, data = free_port(), Path(tempfile.mkdtemp(prefix="xnect-bench-"))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(REPO / p) for p in
+                                                      ("service", "models", "client")))  # fmt: skip
+    log = (data / "server.log").open("wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xnect.cli", "serve", "--port", str(port), "--no-zenoh",
+         "--data-dir", str(data / "worker"), "--log-format", "json", *extra],
+        env=env, stdout=log, stderr=log,
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.3)
+        yield url, proc
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+        shutil.rmtree(data, ignore_errors=True)
+
+
+def frame_size(jpeg: bytes) -> tuple[int, int]:
+    """(width, height) of a JPEG."""
+    h, w = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape[:2]
+    return w, h
 
 
 def jpegs(video: Path, n: int) -> list[bytes]:
@@ -142,28 +183,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="times every attack is replayed")
     ap.add_argument("--fps", type=float, default=5.0, help="the healthy session's send rate")
     args = ap.parse_args()
-    port, data = free_port(), Path(tempfile.mkdtemp(prefix="xnect-abuse-"))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(REPO / p) for p in
-                                                      ("service", "models", "client")))  # fmt: skip
-    log = (data / "server.log").open("wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "xnect.cli", "serve", "--port", str(port), "--no-zenoh",
-         "--data-dir", str(data / "worker"), "--log-format", "json"],
-        env=env, stdout=log, stderr=log,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.3)
+    with worker() as (url, proc):
         frames = jpegs(Path(args.video), 200)
-        h, w = cv2.imdecode(
-            __import__("numpy").frombuffer(frames[0], "uint8"), cv2.IMREAD_COLOR
-        ).shape[:2]
+        w, h = frame_size(frames[0])
         healthy = httpx.post(
             f"{url}/v1/sessions", json={"camera": {"width": w, "height": h}}
         ).json()
@@ -231,14 +253,6 @@ def main() -> int:
         out["problems"] = problems
         print(json.dumps(out, indent=1))
         return 0 if not problems else 1
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -12,12 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import signal
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -25,7 +20,8 @@ from typing import Any
 
 import httpx
 import msgpack
-from abuse import REPO, VIDEO, free_port, jpegs, rss_mb
+import numpy as np
+from abuse import VIDEO, frame_size, jpegs, rss_mb, worker
 from websockets.sync.client import connect
 
 
@@ -76,30 +72,9 @@ def main() -> int:
     ap.add_argument("--video", default=str(VIDEO))
     ap.add_argument("--sample-s", type=float, default=5.0)
     args = ap.parse_args()
-    port, data = free_port(), Path(tempfile.mkdtemp(prefix="xnect-soak-"))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(REPO / p) for p in
-                                                      ("service", "models", "client")))  # fmt: skip
-    log = (data / "server.log").open("wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "xnect.cli", "serve", "--port", str(port), "--no-zenoh",
-         "--data-dir", str(data / "worker"), "--log-format", "json",
-         "--max-sessions", str(max(16, args.sessions))],
-        env=env, stdout=log, stderr=log,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.3)
+    with worker("--max-sessions", str(max(16, args.sessions))) as (url, proc):
         frames = jpegs(Path(args.video), 100)
-        import cv2
-        import numpy as np
-
-        h, w = cv2.imdecode(np.frombuffer(frames[0], np.uint8), cv2.IMREAD_COLOR).shape[:2]
+        w, h = frame_size(frames[0])
         sessions = [
             httpx.post(f"{url}/v1/sessions", json={"camera": {"width": w, "height": h}}).json()
             for _ in range(args.sessions)
@@ -153,14 +128,6 @@ def main() -> int:
         out["pass"] = abs(out["rss_last_vs_second"]) <= 0.05 and not out["sessions_lost"]
         print(json.dumps(out, indent=1))
         return 0 if out["pass"] else 1
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
-        shutil.rmtree(data, ignore_errors=True)
 
 
 if __name__ == "__main__":
