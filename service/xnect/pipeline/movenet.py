@@ -240,19 +240,31 @@ class MoveNetMultiPose:
         """Whether the session takes a dynamic batch (converted with ``batch_split``)."""
         return not isinstance(self.session.get_inputs()[0].shape[0], int)
 
-    def run_raw(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
-        """The model's raw (1, 6, 56) output for one frame and the letterbox used."""
+    def run_raw(
+        self, frame_bgr: np.ndarray, long_side: int | None = None
+    ) -> tuple[np.ndarray, Letterbox]:
+        """The model's raw (1, 6, 56) output for one frame and the letterbox used (input long
+        side ``long_side`` px, default the detector's)."""
         if frame_bgr.ndim != 3:
             raise ValueError(f"frame: expected a (H, W, 3) uint8 BGR image, got {frame_bgr.shape}")
-        box = letterbox_geometry(frame_bgr.shape[1], frame_bgr.shape[0], self.long_side)
+        side = self.long_side if long_side is None else long_side
+        box = letterbox_geometry(frame_bgr.shape[1], frame_bgr.shape[0], side)
         x = letterbox_image(frame_bgr, box)
         (raw,) = self.session.run([self._output], {self._input: x})
         return np.asarray(raw), box
 
-    def detect(self, frame_bgr: np.ndarray) -> MoveNetPeople:
-        """People in one BGR uint8 (H, W, 3) frame of any size; P = 0 when nobody is found."""
-        raw, box = self.run_raw(frame_bgr)
-        return decode_output(raw, box, self.min_person_score)
+    def detect(
+        self,
+        frame_bgr: np.ndarray,
+        long_side: int | None = None,
+        min_person_score: float | None = None,
+    ) -> MoveNetPeople:
+        """People in one BGR uint8 (H, W, 3) frame of any size; P = 0 when nobody is found.
+        long_side / min_person_score: this call's input size and threshold (default: the
+        detector's)."""
+        raw, box = self.run_raw(frame_bgr, long_side)
+        score = self.min_person_score if min_person_score is None else min_person_score
+        return decode_output(raw, box, score)
 
     def detect_batch(self, frames_bgr: Sequence[np.ndarray]) -> list[MoveNetPeople]:
         """``detect`` for each frame. With a dynamic-batch session, frames whose model inputs

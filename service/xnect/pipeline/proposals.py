@@ -175,7 +175,7 @@ def shifted(people: MoveNetPeople, dx: float, dy: float) -> MoveNetPeople:
 class PersonProposer:
     """The proposal stage: MoveNet passes chosen by a ``ProposalPlan``, merged per frame.
 
-    detector: the MoveNet model (its own ``long_side`` is changed per pass and restored).
+    detector: the MoveNet model (each pass gives its own input size and threshold).
     """
 
     def __init__(self, detector: MoveNetMultiPose, options: ProposalOptions) -> None:
@@ -209,10 +209,4 @@ class PersonProposer:
         return merge_people(found, o.same)
 
     def _detect(self, image: np.ndarray, long_side: int) -> MoveNetPeople:
-        d = self.detector
-        saved, saved_score = d.long_side, d.min_person_score
-        d.long_side, d.min_person_score = long_side, self.options.min_score
-        try:
-            return d.detect(image)
-        finally:
-            d.long_side, d.min_person_score = saved, saved_score
+        return self.detector.detect(image, long_side, self.options.min_score)
