@@ -512,7 +512,7 @@ def time_tracked(
     from xnect.settings import Settings
     from xnect.skeleton import COCO_INDEX
 
-    settings = Settings.model_validate({})  # XNECT_PROPOSAL_* as `xnect process` reads them
+    settings = Settings.model_validate({"host": "127.0.0.1"})  # XNECT_* as `xnect process`
     h, w = frames[0].shape[:2]
     stream = PersonStream(
         ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)

@@ -21,6 +21,8 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+from pydantic import ValidationError
+
 from xnect.media import InputError, iter_frames, probe
 from xnect.pipeline.schedule import PersonStream, ScheduleOptions
 from xnect.wire import FrameResult
@@ -135,7 +137,12 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
     from xnect.pipeline.loading import load_estimator
     from xnect.settings import Settings
 
-    settings = Settings.model_validate({})  # XNECT_PROVIDERS, XNECT_PRECISION, XNECT_PROPOSAL_*, …
+    try:  # XNECT_PROVIDERS, XNECT_PRECISION, XNECT_PROPOSAL_*, … as the worker reads them
+        settings = Settings.model_validate({"host": "127.0.0.1"})  # process serves nothing
+    except ValidationError as exc:  # one line: the first problem
+        e = exc.errors()[0]
+        where = "XNECT_" + "_".join(str(x) for x in e["loc"]).upper()
+        raise InputError(f"{where}: {e['msg']}") from exc
     estimator = load_estimator(
         args.models, args.cache_dir or settings.cache_dir, settings.inference_threads,
         getattr(args, "providers", None) or settings.providers,

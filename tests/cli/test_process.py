@@ -246,3 +246,21 @@ def test_unknown_output_formats_are_refused(
     assert proc.returncode == 2, proc.stderr
     assert words in proc.stderr
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_a_bad_xnect_setting_is_one_line_and_the_host_does_not_matter(
+    model_cache: Path | None, shared_data: Path
+) -> None:
+    image = next(iter(sorted((shared_data / "coco").glob("*.jpg"))))
+    env = dict(os.environ, XNECT_PROPOSAL_WHOLE_EVERY="0")
+    if model_cache is not None:
+        env["XNECT_CACHE_DIR"] = str(model_cache)
+    done = subprocess.run([*XNECT, "process", str(image)], capture_output=True, text=True,
+                          env=env, timeout=300)  # fmt: skip
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "XNECT_PROPOSAL_WHOLE_EVERY: Input should be greater than or equal to 1" in done.stderr
+    env = dict(env, XNECT_HOST="0.0.0.0")  # a worker setting: process serves nothing
+    env.pop("XNECT_PROPOSAL_WHOLE_EVERY")
+    done = subprocess.run([*XNECT, "process", str(image)], capture_output=True, text=True,
+                          env=env, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
