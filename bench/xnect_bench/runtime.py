@@ -514,9 +514,7 @@ def time_tracked(
 
     settings = Settings.model_validate({"host": "127.0.0.1"})  # XNECT_* as `xnect process`
     h, w = frames[0].shape[:2]
-    stream = PersonStream(
-        ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
-    )
+    stream = PersonStream(ScheduleOptions.from_settings(settings))
     tracker = stage3_tracker(None, (w, h), settings.default_fov_deg)
     ms, found, people, everyone = [], 0, [], 0
     for i, f in enumerate(frames):

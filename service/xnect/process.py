@@ -155,9 +155,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         h, w = first.image.shape[:2]
         frames = itertools.chain([first], frames)
         tracker = stage3_tracker(intrinsics, (w, h), settings.default_fov_deg)
-        stream = PersonStream(
-            ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
-        )
+        stream = PersonStream(ScheduleOptions.from_settings(settings))
     else:
         from xnect.worker.stage3 import PerFrameTracker
 

@@ -66,11 +66,6 @@ def default_estimator_loader(settings: Settings) -> Callable[[], PoseEstimator]:
     return load
 
 
-def proposal_schedule(settings: Settings) -> ScheduleOptions:
-    """When tracked streams run the person proposals (XNECT_PROPOSAL_*)."""
-    return ScheduleOptions(settings.proposal_whole_every, settings.proposal_sweep_frames)
-
-
 @dataclass
 class Services:
     settings: Settings
@@ -95,7 +90,7 @@ class Services:
         def clip_tracker(camera: CameraSpec, options: SessionOptions) -> SessionTracker:
             return make_tracker(camera, None, options)
 
-        schedule = proposal_schedule(settings)
+        schedule = ScheduleOptions.from_settings(settings)
         runner = ClipRunner(
             store, clip_tracker, metrics, settings.clip_batch, settings.default_fov_deg,
             make_stream=lambda options: person_stream(schedule, options),
@@ -125,7 +120,7 @@ class Services:
         self.limits.check_size(cam.width, cam.height)
         camera = resolve_camera(cam, self.settings.default_fov_deg)
         tracker = make_tracker(camera, body.ground_plane, body.options)
-        stream = person_stream(proposal_schedule(self.settings), body.options)
+        stream = person_stream(ScheduleOptions.from_settings(self.settings), body.options)
         session = self.registry.create(camera, body.ground_plane, body.options, tracker, stream)
         if self.bus is not None:
             bus = self.bus

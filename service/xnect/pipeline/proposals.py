@@ -141,23 +141,26 @@ def merge_people(people: Sequence[MoveNetPeople], same: float) -> MoveNetPeople:
     return MoveNetPeople(keypoints=kp[idx], scores=sc[idx], boxes=bx[idx], person_scores=ps[idx])
 
 
+def _squares(places: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, ≥ 3) centre x, centre y, side px (a region's rotation ignored) → upright squares'
+    (1, Q, 2) lower and upper corners, to compare with (T, 1, 2) tile corners."""
+    half = places[:, 2:3] / 2.0
+    return (places[:, :2] - half)[None], (places[:, :2] + half)[None]
+
+
 def covered(tiles: np.ndarray, regions: np.ndarray) -> np.ndarray:
     """(T,) bool: tile (T, 4 x0, y0, x1, y1 px) lies inside the upright square of some region
     ((Q, 4) centre x, centre y, side px, rotation)."""
-    half = regions[:, 2] / 2.0
-    lo = regions[:, :2] - half[:, None]
-    hi = regions[:, :2] + half[:, None]
-    inside = (tiles[:, None, :2] >= lo[None]) & (tiles[:, None, 2:] <= hi[None])  # (T, Q, 2)
+    lo, hi = _squares(regions)
+    inside = (tiles[:, None, :2] >= lo) & (tiles[:, None, 2:] <= hi)  # (T, Q, 2)
     return np.asarray(np.any(np.all(inside, axis=-1), axis=1))
 
 
 def overlapping(tiles: np.ndarray, places: np.ndarray) -> np.ndarray:
     """(T,) bool: tile (T, 4 x0, y0, x1, y1 px) overlaps the upright square of some place
     ((F, 3) centre x, centre y, side px)."""
-    half = places[:, 2] / 2.0
-    lo = places[:, :2] - half[:, None]
-    hi = places[:, :2] + half[:, None]
-    hit = (tiles[:, None, :2] < hi[None]) & (tiles[:, None, 2:] > lo[None])  # (T, F, 2)
+    lo, hi = _squares(places)
+    hit = (tiles[:, None, :2] < hi) & (tiles[:, None, 2:] > lo)  # (T, F, 2)
     return np.asarray(np.any(np.all(hit, axis=-1), axis=1))
 
 

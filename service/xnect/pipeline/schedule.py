@@ -6,10 +6,14 @@ Kept apart from the models (no ONNX Runtime here) so the worker's session state 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from xnect.pipeline.types import FramePoses
+
+if TYPE_CHECKING:
+    from xnect.settings import Settings
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,11 @@ class ScheduleOptions:
     whole_every: int = 3
     sweep_frames: int = 15
     every_frame: bool = False
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> ScheduleOptions:
+        """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``)."""
+        return cls(settings.proposal_whole_every, settings.proposal_sweep_frames)
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
