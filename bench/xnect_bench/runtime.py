@@ -13,6 +13,8 @@
 - ``sessions``: aggregate throughput of 1/2/4/8 concurrent sessions through a real
   ``xnect serve`` (uvicorn on 127.0.0.1, WebSocket clients of the SDK).
 - ``stage3``: Stage III alone (`xnect_bench.stage3`).
+- ``floor``: the floor and the world frame: synthetic truth and a real video
+  (`xnect_bench.floor`).
 - ``all``: people + mediapipe + sessions, with the key ratios and peak memory.
 """
 
@@ -317,6 +319,7 @@ class EndToEnd:
             width=image.shape[1],
             height=image.shape[0],
             people=people,
+            floor=self.tracker.floor(),
             dropped=0,
         )
         payload = Outgoing(result).msgpack
@@ -879,6 +882,12 @@ def bench_stage3(args: argparse.Namespace) -> dict[str, Any]:
     return run(people=people, frames=max(args.frames, 10))
 
 
+def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
+    from xnect_bench.floor import main as floor_main
+
+    return floor_main(args)
+
+
 def _native(name: str) -> Any:
     def run(args: argparse.Namespace) -> dict[str, Any]:
         from xnect_bench import native
@@ -898,6 +907,7 @@ BENCHES = {
     "crowd": bench_crowd,
     "sessions": bench_sessions,
     "stage3": bench_stage3,
+    "floor": bench_floor,
     "all": bench_all,
 }
 

@@ -270,7 +270,8 @@ def _report_switch(new: int | None, old: int | None) -> None:
 
 def cmd_people(args: argparse.Namespace) -> int:
     """The people of a session over its next results: id, frames seen, first/last time,
-    last root position (m, camera frame) — the ids `--person` takes."""
+    last root position (m; world frame on the floor when the server gives it, else camera
+    frame) — the ids `--person` takes."""
     seen: dict[int, dict[str, Any]] = {}
     n = 0
     with _client(args) as client:
@@ -282,10 +283,13 @@ def cmd_people(args: argparse.Namespace) -> int:
                 row = seen.setdefault(p.id, {"frames": 0, "first_s": result.timestamp_us / 1e6})
                 row["frames"] += 1
                 row["last_s"] = result.timestamp_us / 1e6
-                row["root"] = p.root_position
+                row["root"] = p.world_root_position or p.root_position
+                row["frame"] = "world" if p.world_root_position else "camera"
             if n >= args.frames:
                 break
-    print(f"{'id':>4} {'frames':>6} {'first s':>9} {'last s':>9}  root position (m)")
+    frames = {row.get("frame", "camera") for row in seen.values()}
+    axes = "world: x left, y up, z away" if frames == {"world"} else "camera frame"
+    print(f"{'id':>4} {'frames':>6} {'first s':>9} {'last s':>9}  root position (m, {axes})")
     for pid, row in sorted(seen.items()):
         root = "" if row["root"] is None else ", ".join(f"{v:+.2f}" for v in row["root"])
         print(f"{pid:>4} {row['frames']:>6} {row['first_s']:>9.2f} {row['last_s']:>9.2f}  {root}")
@@ -302,7 +306,7 @@ def cmd_vmc(args: argparse.Namespace) -> int:
         skeleton = client.skeleton()
         with VmcSender(skeleton, host, port, person_id=args.person, mirror=args.mirror,
                        root_translation=not args.no_root_translation, hold_s=args.hold,
-                       on_switch=_report_switch) as sender:  # fmt: skip
+                       on_switch=_report_switch, frame=args.frame) as sender:  # fmt: skip
             _log(f"session {args.session_id} to VMC {host}:{port}")
             try:
                 for result in _results(args, client):
@@ -413,6 +417,13 @@ def build_parser() -> argparse.ArgumentParser:
             )
             p.add_argument("--no-root-translation", action="store_true",
                            help="keep the avatar's root at the origin")  # fmt: skip
+            p.add_argument(
+                "--frame",
+                choices=["world", "camera"],
+                default="world",
+                help="world: the avatar on the floor the server found (default); camera: "
+                "camera-relative root",
+            )
         p.set_defaults(func=func)
     return parser
 

@@ -31,6 +31,15 @@ class PersonResult(_Wire):
     root_position: list[float] | None = Field(None, description="(3,) metres, camera frame")
     dofs: list[float] | None = None
     tracking_state: list[int] | None = None
+    world_joints_3d: list[list[float]] | None = Field(
+        None, description="(J, 3) metres, world frame on the floor: y up, floor at y = 0"
+    )
+    world_root_position: list[float] | None = Field(None, description="(3,) metres, world frame")
+    world_root_rotation: list[float] | None = Field(
+        None, description="(4,) root quaternion x, y, z, w, world frame"
+    )
+    root_state: int | None = Field(None, description="2 tracked, 1 uncertain")
+    root_sd_m: float | None = None
 
     def joints_3d_array(self) -> np.ndarray:
         """(J, 3) float64 metres."""
@@ -47,6 +56,20 @@ class PersonResult(_Wire):
         return np.asarray(self.rotations, dtype=np.float64).reshape(-1, 4)
 
 
+class FloorResult(_Wire):
+    """The floor (normal · p + height = 0, p camera frame) and its world frame: origin on the
+    floor below the camera, y up, z away from the camera, x to its left."""
+
+    normal: list[float]
+    height_m: float
+    pitch_deg: float
+    roll_deg: float
+    confidence: float
+    source: str
+    camera_position: list[float]
+    camera_rotation: list[float]
+
+
 class FrameResult(_Wire):
     """All people of one processed frame."""
 
@@ -60,6 +83,7 @@ class FrameResult(_Wire):
     height: int
     source: str | None = None
     people: list[PersonResult]
+    floor: FloorResult | None = None
     dropped: int | None = None
 
 
@@ -92,6 +116,7 @@ class CameraIn(_Wire):
 class GroundPlane(_Wire):
     camera_height_m: float
     pitch_deg: float = 0.0
+    roll_deg: float = 0.0
 
 
 class SessionOptions(_Wire):
@@ -130,6 +155,7 @@ class SessionPublic(_Wire):
     frames_url: str | None = None
     zenoh: ZenohKeys | None = None
     camera: dict[str, Any] | None = None
+    floor: FloorResult | None = None
 
 
 class SessionCreated(SessionPublic):

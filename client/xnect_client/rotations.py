@@ -24,6 +24,17 @@ _RULES: dict[str, tuple[str, tuple[str, str] | None]] = {
 }
 
 
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions x, y, z, w (normalised here) → (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)  # fmt: skip
+
+
 def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
     """(..., 3, 3) rotation matrices → (..., 4) unit quaternions x, y, z, w with w >= 0."""
     r = np.asarray(r, dtype=np.float64)

@@ -42,9 +42,20 @@ such root-relative people keep their root at the origin.
 
 The root: ``Root/Pos`` is the avatar's floor point and ``Hips`` carries the pelvis height above
 it (the skeleton's rest leg length), so root + hips = the pelvis. With ``root_translation``
-the root follows the person: ``camera_position + A @ root_position - (0, hips_height, 0)``,
-where ``camera_position`` is the camera in the engine's world (default 1.2 m above the floor at
-the origin, so a person 3 m away stands at Z = -3); otherwise the root stays at the origin.
+the root follows the person, in one of two frames (``frame``):
+
+- ``"world"`` (default, for results of Stage III): the floor's world frame the server found
+  or was given (y up, floor at y = 0, z away from the camera, x to its left; see
+  ``FloorResult``). ``B = A @ diag(-1, -1, 1)`` maps it to Unity (the floor is Unity's y = 0,
+  the camera at the origin's floor point looking along -Z): root = ``B @
+  world_root_position - (0, hips_height, 0)``, and the Hips rotation is the person's world
+  rotation, ``B @ R_world @ A.T``, so the avatar stands upright on the floor however the
+  camera is tilted.
+- ``"camera"``: ``camera_position + A @ root_position - (0, hips_height, 0)``, where
+  ``camera_position`` is the camera in the engine's world (default 1.2 m above the floor at
+  the origin, so a person 3 m away stands at Z = -3); the Hips rotation is camera-relative.
+
+Without root_translation the root stays at the origin.
 """
 
 from __future__ import annotations
@@ -60,7 +71,7 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import UDPClient
 
 from xnect_client.models import FrameResult, PersonResult, SkeletonInfo
-from xnect_client.rotations import RotationSolver
+from xnect_client.rotations import RotationSolver, matrix_to_quaternion, quaternion_to_matrix
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 39539
@@ -186,15 +197,25 @@ class VmcPose:
             )
 
 
+def world_axes(mirror: bool) -> np.ndarray:
+    """(3,) diagonal of ``B`` mapping world (floor) coordinates to Unity coordinates."""
+    return unity_axes(mirror) * np.array([-1.0, -1.0, 1.0])
+
+
 def person_to_vmc(
     person: PersonResult,
     bones: BoneMap,
     camera_position: Sequence[float] = (0.0, 1.2, 0.0),
     root_translation: bool = True,
+    frame: str = "world",
 ) -> VmcPose:
-    """A result person to a `VmcPose` (Unity frame, local bone transforms). People without
-    rotations (sessions without Stage III) get them from their joints (`RotationSolver`:
-    bone directions exact, limb twist unknown)."""
+    """A result person to a `VmcPose` (Unity frame, local bone transforms), its root in the
+    world frame on the floor (default; people without world fields fall back to the camera
+    frame) or the camera frame (module doc). People without rotations (sessions without
+    Stage III) get them from their joints (`RotationSolver`: bone directions exact, limb twist
+    unknown)."""
+    if frame not in ("world", "camera"):
+        raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
     rotations = person.rotations_array()
     if rotations is None:
         rotations = bones.solver.rotations(person.joints_3d_array())
@@ -205,7 +226,20 @@ def person_to_vmc(
         )
     local_q = quaternions_to_unity(rotations[bones.joint_index], bones.mirror)
     placed = person.root_position is not None or not person.root_relative
-    if root_translation and placed:
+    world = (
+        frame == "world"
+        and person.world_root_position is not None
+        and person.world_root_rotation is not None
+    )
+    if world:
+        a, b = unity_axes(bones.mirror), world_axes(bones.mirror)
+        r_world = quaternion_to_matrix(np.asarray(person.world_root_rotation, np.float64))
+        hips = int(np.flatnonzero(bones.joint_index == bones.root_index)[0])
+        local_q[hips] = matrix_to_quaternion(b[:, None] * r_world * a[None, :])
+    if root_translation and world:
+        pelvis_w = np.asarray(person.world_root_position, dtype=np.float64)
+        root = b * pelvis_w - np.array([0.0, bones.hips_height, 0.0])
+    elif root_translation and placed:
         pelvis = (
             np.asarray(person.root_position, dtype=np.float64)
             if person.root_position is not None
@@ -324,15 +358,18 @@ class VmcSender:
         root_translation: bool = True,
         hold_s: float = 2.0,
         on_switch: Callable[[int | None, int | None], None] | None = None,
+        frame: str = "world",
     ) -> None:
         """hold_s / on_switch: see `PersonSelector` (the nearest person is held through gaps
-        of up to hold_s seconds; each switch is reported)."""
+        of up to hold_s seconds; each switch is reported). frame: "world" (the avatar on the
+        floor the server found) or "camera" (see `person_to_vmc`)."""
         if not 0 < port < 65536:
             raise ValueError(f"VMC port {port}: expected 1..65535")
         self.bones = BoneMap.from_skeleton(skeleton, mirror=mirror)
         self.selector = PersonSelector(person_id, hold_s, on_switch)
         self.camera_position = tuple(float(v) for v in camera_position)
         self.root_translation = root_translation
+        self.frame = frame
         self._udp = UDPClient(host, port)
         self._t0 = time.monotonic()
         self.sent = 0
@@ -341,7 +378,8 @@ class VmcSender:
         person = self.selector.choose(result)
         if person is None:
             return None
-        return person_to_vmc(person, self.bones, self.camera_position, self.root_translation)
+        return person_to_vmc(person, self.bones, self.camera_position, self.root_translation,
+                             self.frame)  # fmt: skip
 
     def send(self, result: FrameResult) -> VmcPose | None:
         """Send the chosen person of `result` (or a 'tracking lost' OK); returns its pose."""

@@ -91,7 +91,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="bvh: only people seen for at least this long",
     )
+    p.add_argument(
+        "--frame",
+        choices=["world", "camera"],
+        default="world",
+        help="bvh: axes of the files: world (on the floor, Y up; default) or camera",
+    )
     p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in pixels")
+    p.add_argument(
+        "--ground-plane",
+        default=None,
+        metavar="HEIGHT,PITCH[,ROLL]",
+        help="the floor, if known: camera height (m), pitch and roll (degrees, pitch > 0 "
+        "looking down); default: found from the people's feet",
+    )
     p.add_argument("--models", default="default", help="model family or folder")
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--no-track", action="store_true", help="per-frame output only (no Stage III)")
@@ -119,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
         "what",
         nargs="?",
         default="pipeline",
-        help="pipeline, people, mediapipe, sessions, stage3, all, backbone, native_people",
+        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, all, backbone, "
+        "native_people",
     )
     p.add_argument("--cache-dir", default=None)
     p.add_argument("--frames", type=int, default=30)
@@ -137,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=None, help="seconds per sessions level")
     p.add_argument("--batch-window-ms", type=float, default=None)
     p.add_argument("--no-mediapipe", action="store_true", help="all: leave MediaPipe out")
+    p.add_argument("--video", default=None, help="floor: the real video (default vtest.avi)")
     p.add_argument("--out", default=None, help="also write the JSON to this file")
     p.add_argument(
         "--data",

@@ -2,7 +2,9 @@
 
 Writes one JSON object per frame (JSON lines) to stdout or --out; with Stage III (videos, by
 default) people carry stable ids, camera-frame positions and joint angles; `--format bvh
---out DIR` writes one BVH per person id.
+--out DIR` writes one BVH per person id, on the floor's world frame by default (`--frame`).
+The floor is found from the people's feet unless `--ground-plane` gives it; every result
+carries it (`floor`) and each person's world-frame joints and root.
 
 Inputs: an image; a video; a folder. A folder whose images all have the same size is one
 sequence (frames of a video at 30 fps, tracked); a folder of images of different sizes, or
@@ -25,7 +27,7 @@ from pydantic import ValidationError
 
 from xnect.media import InputError, iter_frames, probe
 from xnect.pipeline.schedule import PersonStream, ScheduleOptions
-from xnect.wire import FrameResult
+from xnect.wire import FrameResult, GroundPlane
 
 if TYPE_CHECKING:
     from xnect.media import Frame
@@ -44,6 +46,23 @@ def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | No
     if fx <= 0 or fy <= 0:
         raise InputError(f"--intrinsics: expected fx,fy,cx,cy in pixels (fx, fy > 0), got {text!r}")
     return fx, fy, cx, cy
+
+
+def parse_ground_plane(text: str | None) -> GroundPlane | None:
+    """'height,pitch[,roll]' (metres, degrees) to a GroundPlane; InputError if malformed."""
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+        if len(vals) not in (2, 3):
+            raise ValueError("expected 2 or 3 numbers")
+        names = ("camera_height_m", "pitch_deg", "roll_deg")
+        return GroundPlane.model_validate(dict(zip(names, vals, strict=False)))
+    except (ValueError, ValidationError) as exc:
+        raise InputError(
+            f"--ground-plane: expected HEIGHT,PITCH[,ROLL] (metres, degrees; height in (0, 20),"
+            f" angles in (-90, 90)), got {text!r}"
+        ) from exc
 
 
 def frame_results(
@@ -72,16 +91,20 @@ def frame_results(
                 height=h,
                 source=Path(frame.source).name if photos else None,
                 people=people,
+                floor=tracker.floor(),
             ),
             tracked,
         )
 
 
 def stage3_tracker(
-    intrinsics: tuple[float, float, float, float] | None, size: tuple[int, int], fov_deg: float
+    intrinsics: tuple[float, float, float, float] | None,
+    size: tuple[int, int],
+    fov_deg: float,
+    ground: GroundPlane | None = None,
 ) -> SessionTracker:
     """The worker's Stage III tracker for a w × h video (intrinsics in px, else a horizontal
-    field of view of fov_deg degrees)."""
+    field of view of fov_deg degrees; the floor given, else found)."""
     from xnect.wire import CameraIn, Intrinsics, SessionOptions
     from xnect.worker.stage3 import make_tracker, resolve_camera
 
@@ -89,7 +112,7 @@ def stage3_tracker(
     k = None if intrinsics is None else Intrinsics(fx=intrinsics[0], fy=intrinsics[1],
                                                    cx=intrinsics[2], cy=intrinsics[3])  # fmt: skip
     camera = resolve_camera(CameraIn(width=w, height=h, intrinsics=k), fov_deg)
-    return make_tracker(camera, None, SessionOptions())
+    return make_tracker(camera, ground, SessionOptions())
 
 
 JSONL_SUFFIXES = (".jsonl", ".json", ".ndjson")
@@ -131,6 +154,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         or (info.kind == "folder" and getattr(args, "photos", False))
     )
     intrinsics = parse_intrinsics(args.intrinsics)
+    ground = parse_ground_plane(getattr(args, "ground_plane", None))
     if args.format == "bvh" and (args.out is None or photos):
         raise InputError("--format bvh needs a video or a folder of frames and --out DIR")
 
@@ -154,7 +178,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         first = next(frames)
         h, w = first.image.shape[:2]
         frames = itertools.chain([first], frames)
-        tracker = stage3_tracker(intrinsics, (w, h), settings.default_fov_deg)
+        tracker = stage3_tracker(intrinsics, (w, h), settings.default_fov_deg, ground)
         stream = PersonStream(ScheduleOptions.from_settings(settings))
     else:
         from xnect.worker.stage3 import PerFrameTracker
@@ -177,7 +201,8 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         from xnect.tracking.bvh import write_bvh
 
         people: Any = history  # the trackers' TrackedPerson lists
-        paths = write_bvh(people, info.fps or 30.0, Path(args.out), args.min_seconds)
+        paths = write_bvh(people, info.fps or 30.0, Path(args.out), args.min_seconds,
+                          getattr(args, "frame", "world"))  # fmt: skip
         print(json.dumps({"bvh": {str(k): str(v) for k, v in paths.items()}}), file=sys.stderr)
     return 0
 

@@ -40,6 +40,40 @@ class PersonResult(BaseModel):
     tracking_state: list[int] | None = Field(
         default=None, description="(J,) 2 tracked, 1 inferred, 0 not tracked (as Kinect)"
     )
+    world_joints_3d: list[list[float]] | None = Field(
+        default=None,
+        description="(J, 3) metres, world frame on the floor (see FloorResult): y up, "
+        "floor at y = 0, z away from the camera, x to the camera's left",
+    )
+    world_root_position: list[float] | None = Field(
+        default=None, description="(3,) metres, world frame"
+    )
+    world_root_rotation: list[float] | None = Field(
+        default=None, description="(4,) the root's unit quaternion x, y, z, w in the world frame"
+    )
+    root_state: int | None = Field(
+        default=None, description="2 tracked, 1 uncertain (the filtered root's spread is large)"
+    )
+    root_sd_m: float | None = Field(
+        default=None, description="standard deviation of the root's floor position, metres"
+    )
+
+
+class FloorResult(BaseModel):
+    """The floor (Kinect's FloorClipPlane: normal · p + height = 0 on the floor, p in the
+    camera frame) and the world frame it defines: origin on the floor below the camera, y up,
+    z away from the camera along the floor, x to the camera's left, metres."""
+
+    normal: list[float] = Field(..., description="(3,) unit up normal, camera frame")
+    height_m: float = Field(..., description="camera height above the floor, metres")
+    pitch_deg: float = Field(..., description="camera pitch, degrees, positive looking down")
+    roll_deg: float = Field(..., description="camera roll, degrees")
+    confidence: float = Field(..., description="in [0, 1]: 0 the default, 1 given")
+    source: Literal["default", "estimated", "given"]
+    camera_position: list[float] = Field(..., description="(3,) camera centre, world frame")
+    camera_rotation: list[float] = Field(
+        ..., description="(4,) quaternion x, y, z, w taking camera-frame vectors to the world"
+    )
 
 
 class FrameResult(BaseModel):
@@ -57,6 +91,9 @@ class FrameResult(BaseModel):
         default=None, description="file name of the photo (`xnect process` on photos)"
     )
     people: list[PersonResult]
+    floor: FloorResult | None = Field(
+        default=None, description="the floor and world frame (Stage III only)"
+    )
     dropped: int | None = Field(
         default=None, description="frames of this session dropped so far (live sessions only)"
     )
@@ -142,12 +179,14 @@ class CameraPublic(BaseModel):
 
 
 class GroundPlane(BaseModel):
-    """Optional floor calibration: camera height above the floor and its downward pitch."""
+    """A known floor: camera height above it, downward pitch and roll. Without one the
+    floor is estimated from the people's feet (`FrameResult.floor`)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     camera_height_m: float = Field(..., gt=0, lt=20, description="metres above the floor")
     pitch_deg: float = Field(default=0.0, gt=-90, lt=90, description="downward tilt, degrees")
+    roll_deg: float = Field(default=0.0, gt=-90, lt=90, description="roll, degrees")
 
 
 class SessionOptions(BaseModel):
@@ -195,6 +234,9 @@ class SessionPublic(BaseModel):
     id: str
     camera: CameraPublic
     ground_plane: GroundPlane | None
+    floor: FloorResult | None = Field(
+        default=None, description="the floor as known now (given or estimated; Stage III)"
+    )
     options: SessionOptions
     tracker: str = Field(..., description="'stage3' or 'per-frame'")
     created_us: int

@@ -156,7 +156,11 @@ def test_sessions_crud_and_token(http: httpx.Client) -> None:
     assert {s["id"], t.json()["id"]} <= listed
     assert all("token" not in x for x in http.get("/v1/sessions").json()["sessions"])
     got = http.get(f"/v1/sessions/{s['id']}").json()
-    assert got["ground_plane"] == {"camera_height_m": 1.5, "pitch_deg": 10.0}
+    assert got["ground_plane"] == {"camera_height_m": 1.5, "pitch_deg": 10.0, "roll_deg": 0.0}
+    # The given plane is the session's floor, and defines its world frame.
+    assert got["floor"]["source"] == "given" and got["floor"]["confidence"] == 1.0
+    assert got["floor"]["height_m"] == 1.5 and got["floor"]["pitch_deg"] == 10.0
+    assert got["floor"]["camera_position"] == [0.0, 1.5, 0.0]
     assert got["zenoh"]["frames"] == f"xnect/v1/sessions/{s['id']}/frames"
     assert http.delete(f"/v1/sessions/{s['id']}").status_code == 403
     assert (

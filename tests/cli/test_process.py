@@ -131,6 +131,30 @@ def test_video_with_several_people(
         check_frame(f, 768, 576)
     counts = [len(f["people"]) for f in frames]
     assert max(counts) >= 3, counts
+    # Every frame carries the floor (found from the walkers' feet within the clip) and every
+    # person the world frame on it.
+    assert all(f["floor"]["source"] in ("default", "estimated") for f in frames)
+    assert frames[-1]["floor"]["source"] == "estimated", frames[-1]["floor"]
+    assert frames[-1]["floor"]["confidence"] >= 0.5
+    people = [p for f in frames for p in f["people"]]
+    assert all(len(p["world_joints_3d"]) == len(p["joints_3d"]) for p in people)
+    assert all(p["root_state"] in (1, 2) for p in people)
+
+
+def test_a_given_ground_plane_wins_and_a_bad_one_is_refused(
+    model_cache: Path | None, vtest_avi: Path, tmp_path: Path
+) -> None:
+    clip = cut_video(vtest_avi, tmp_path / "vtest5.avi", 5)
+    proc = run_xnect("process", str(clip), "--ground-plane", "6,25,1", model_cache=model_cache)
+    assert proc.returncode == 0, proc.stderr
+    floors = [json.loads(x)["floor"] for x in proc.stdout.splitlines()]
+    assert all(f["source"] == "given" and f["height_m"] == 6.0 for f in floors)
+    assert floors[0]["pitch_deg"] == 25.0 and floors[0]["roll_deg"] == pytest.approx(1.0)
+    for bad in ("6", "6,25,1,0", "-1,10", "2,95", "x,y"):
+        proc = run_xnect("process", str(clip), f"--ground-plane={bad}", model_cache=model_cache)
+        assert proc.returncode == 2, bad
+        assert "--ground-plane: expected HEIGHT,PITCH[,ROLL]" in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize(

@@ -24,6 +24,7 @@ from xnect_client.vmc import (
     person_to_vmc,
     positions_to_unity,
     quaternions_to_unity,
+    world_axes,
 )
 
 CAMERA_POSITION = (0.0, 1.2, 0.0)
@@ -98,6 +99,63 @@ def test_unity_fk_reproduces_the_person(
             joints[names.index(source)], mirror
         )
         assert np.allclose(world[bone], expected, atol=1e-6), (bone, world[bone], expected)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+@pytest.mark.parametrize("name", ["t_pose", "turned_and_leaning"])
+def test_world_frame_puts_the_avatar_upright_on_the_floor(
+    skeleton: SkeletonInfo, name: str, mirror: bool
+) -> None:
+    """A person standing on the floor seen by a camera 3 m up, pitched down 25°: in the
+    world frame (default) every Unity bone is at B @ the person's world joint, the avatar is
+    upright (Head straight above Hips for the T-pose) and its feet are on Unity's floor; the
+    camera frame keeps the camera's tilt."""
+    from scipy.spatial.transform import Rotation
+    from xnect.tracking.camera import GroundPlane
+
+    ground = GroundPlane(3.0, np.radians(25.0))
+    rot = ground.world_rotation
+    theta = pose_theta(**{k: v for k, v in POSES[name].items() if not k.startswith("root")})
+    body = Rotation.from_euler("ZXY", [POSES[name].get("root_rz", 0.0),
+                                       POSES[name].get("root_rx", 0.0),
+                                       POSES[name].get("root_ry", 0.0)]).as_matrix()
+    r_cam = rot.T @ np.diag([-1.0, -1.0, 1.0]) @ body  # upright in the world, then the pose
+    order = [DOF_LAYOUT.index(n) for n in ("root_rz", "root_rx", "root_ry")]
+    theta[order] = Rotation.from_matrix(r_cam).as_euler("ZXY")
+    theta[:3] = (np.array([0.5, 0.0, 4.0]) - ground.camera_position) @ rot
+    pose = forward_kinematics(theta[None], REST_OFFSETS[None].copy())
+    lowest = ground.height_above(pose.positions[0]).min()
+    theta[:3] -= lowest * ground.up  # feet on the floor
+    person = make_person(theta)
+    world_joints = ground.to_world(person.joints_3d_array())
+    person.world_joints_3d = world_joints.tolist()
+    person.world_root_position = world_joints[0].tolist()
+    person.world_root_rotation = Rotation.from_matrix(rot @ r_cam).as_quat().tolist()
+    bones = BoneMap.from_skeleton(skeleton, mirror=mirror)
+    vmc = person_to_vmc(person, bones)
+    sent = dict(zip(vmc.bone_names, zip(vmc.bone_positions, vmc.bone_rotations, strict=True),
+                    strict=True))  # fmt: skip
+    unity = unity_fk(vmc.root_position, vmc.root_rotation, sent)
+    names = skeleton.names
+    for bone, joint in BONE_JOINT.items():
+        source = joint
+        if mirror and joint.startswith(("left_", "right_")):
+            side, rest = joint.split("_", 1)
+            source = ("right_" if side == "left" else "left_") + rest
+        expected = world_axes(mirror) * world_joints[names.index(source)]
+        assert np.allclose(unity[bone], expected, atol=1e-6), (bone, unity[bone], expected)
+    feet = min(unity[b][1] for b in ("LeftFoot", "RightFoot", "LeftToes", "RightToes"))
+    assert feet == pytest.approx(0.0, abs=0.1)
+    if name == "t_pose":
+        up = unity["Head"] - unity["Hips"]
+        assert np.degrees(np.arccos(up[1] / np.linalg.norm(up))) < 1.0
+        tilted = person_to_vmc(person, bones, frame="camera")
+        cam_up = (unity_fk(tilted.root_position, tilted.root_rotation,
+                           dict(zip(tilted.bone_names, zip(tilted.bone_positions,
+                                                           tilted.bone_rotations,
+                                                           strict=True), strict=True))))
+        d = cam_up["Head"] - cam_up["Hips"]
+        assert np.degrees(np.arccos(d[1] / np.linalg.norm(d))) == pytest.approx(25.0, abs=1.0)
 
 
 def test_t_pose_is_identity_and_faces_the_camera(skeleton: SkeletonInfo) -> None:

@@ -1,6 +1,6 @@
 """BVH export: the file parses back (own reader and two independent PyPI parsers, ``bvh``
 and ``bvhio``), channel and frame counts match, and the joint positions it encodes are the
-tracker's within 1 mm."""
+tracker's within 1 mm, in the camera frame and in the world frame on the floor (default)."""
 
 from __future__ import annotations
 
@@ -39,17 +39,23 @@ def tracked(tmp_path_factory: pytest.TempPathFactory) -> tuple[list, dict[int, P
         img = render(W, H, [obs.joints_2d[t, k] for k in people],
                      [(0, 0, 200), (200, 0, 0)][: len(people)], seed=t)  # fmt: skip
         seq.append(tracker.update(img, frame_poses(obs, t, people, W, H), 1 + t * 33_333))
-    paths = write_bvh(seq, FPS, tmp_path_factory.mktemp("bvh"))
+    paths = write_bvh(seq, FPS, tmp_path_factory.mktemp("bvh"), frame="camera")
     return seq, paths
 
 
-def _reference(seq: list, pid: int) -> np.ndarray:
+@pytest.fixture(scope="module")
+def tracked_world(tracked, tmp_path_factory: pytest.TempPathFactory) -> dict[int, Path]:
+    seq, _ = tracked
+    return write_bvh(seq, FPS, tmp_path_factory.mktemp("bvh_world"))
+
+
+def _reference(seq: list, pid: int, field: str = "joints_3d") -> np.ndarray:
     """(N, J, 3) tracked joints of person pid, holding the last pose where unseen."""
     out, last = [], None
     for frame in seq:
         last = next((p for p in frame if p.id == pid), last)
         if last is not None:
-            out.append(last.joints_3d)
+            out.append(getattr(last, field))
     return np.stack(out)
 
 
@@ -95,6 +101,27 @@ def test_positions_reproduce_the_tracked_joints(tracked, pid: int) -> None:
     print(f"person {pid}: BVH positions vs tracked, max {err_own * 1e3:.4f} mm (own reader), "
           f"{err_io * 1e3:.4f} mm (bvhio)")  # fmt: skip
     assert err_own < 1e-3 and err_io < 1e-3
+
+
+@pytest.mark.parametrize("pid", [1, 2])
+def test_world_frame_file_reproduces_the_world_joints(tracked, tracked_world, pid: int) -> None:
+    """The default file is in the floor's world frame (Y up): its joints are the tracked
+    world joints (own reader and bvhio), the same motion as the camera-frame file."""
+    seq, _ = tracked
+    ref = _reference(seq, pid, "world_joints")
+    own = read_bvh(tracked_world[pid].read_text()).positions() / 100.0
+    root = bvhio.readAsHierarchy(str(tracked_world[pid]))
+    joints = {j.Name: j for j, _, _ in root.layout()}
+    root.loadPose(10)
+    pos = np.array([[joints[n].PositionWorld.x, joints[n].PositionWorld.y,
+                     joints[n].PositionWorld.z] for n in JOINT_NAMES]) / 100.0  # fmt: skip
+    err_own = np.linalg.norm(own[5:] - ref[5:], axis=-1).max()
+    err_io = np.linalg.norm(pos - ref[10], axis=-1).max()
+    print(f"person {pid}: world BVH vs tracked, max {err_own * 1e3:.4f} mm (own), "
+          f"{err_io * 1e3:.4f} mm (bvhio)")  # fmt: skip
+    assert err_own < 1e-3 and err_io < 1e-3
+    index = json.loads((tracked_world[pid].parent / "index.json").read_text())
+    assert index["frame"] == "world"
 
 
 def test_malformed_bvh_is_rejected() -> None:

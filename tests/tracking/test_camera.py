@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from _synth import frame_poses, observe, person_lengths, render, walking_theta
 from xnect.tracking.camera import Camera, GroundPlane
+from xnect.tracking.floor import planted_feet
 from xnect.tracking.tracker import Tracker
 
 W, H = 1280, 720
@@ -73,9 +74,10 @@ def test_placement_from_reprojection_and_height_from_ground_plane() -> None:
         th, lengths = _walk_on_floor(ground, scale)
         cam = Camera.from_fov(W, H, ground=ground)
         obs0 = observe([th], [lengths], cam, 0, 0, 0)
-        # Put the ankles 8 cm above the floor by moving the root along the floor normal.
-        ankles = obs0.positions[:, 0, [22, 26]].mean(axis=1)
-        lift = 0.08 - ground.height_above(ankles)
+        # Stand on the floor: the lowest foot joint at its planted height (ankle 8 cm, toe
+        # 2 cm), by moving the root along the floor normal.
+        _, above = planted_feet(obs0.positions[:, 0], ground)
+        lift = -above
         th[:, 0:3] += lift[:, None] * ground.up
         obs = observe([th], [lengths], cam, noise_2d=1.0, noise_3d=0.01, drop=0.0, seed=2)
         # The per-frame 3D has the size of a standard person (scale 1), as a network predicts:

@@ -150,6 +150,7 @@ class Services:
             id=session.id,
             camera=session.camera.to_public(),
             ground_plane=session.ground_plane,
+            floor=session.tracker.floor(),
             options=session.options,
             tracker=session.tracker.kind,
             created_us=session.created_us,

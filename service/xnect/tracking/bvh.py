@@ -5,9 +5,15 @@ Format: standard ``HIERARCHY`` / ``MOTION``, centimetres, every joint of ``xnect
 Xrotation Yrotation``, the others 3 rotation channels ``Zrotation Xrotation Yrotation``, i.e.
 R = Rz·Rx·Ry as in ``kinematics``), leaves closed by an ``End Site``.
 
-Axes: BVH tools (Blender, MotionBuilder) expect Y up, so the file is in the camera frame turned
-180° about x: X = x (right), Y = −y (up), Z = −z (toward the camera). With C = diag(1, −1, −1)
-a rotation R of the camera frame becomes C·R·C, whose ZXY Euler angles are (−z, x, −y).
+Axes (``frame``): BVH tools (Blender, MotionBuilder) expect Y up.
+- ``"world"`` (default): the floor's world frame (``GroundPlane``): Y up, the floor at Y = 0,
+  Z away from the camera along the floor, X to the camera's left; the avatar stands on the
+  floor. The root's rotation is its world rotation times C (below); the other joints as in
+  the camera frame.
+- ``"camera"``: the camera frame turned 180° about x: X = x (right), Y = −y (up), Z = −z
+  (toward the camera).
+With C = diag(1, −1, −1) the skeleton's offsets become C·o and a joint rotation R of the
+camera frame C·R·C, whose ZXY Euler angles are (−z, x, −y).
 
 Frames run from a person's first to last appearance; frames where the person was not seen
 repeat the last pose. Offsets are the person's final bone offsets (after the bone-length
@@ -20,8 +26,10 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from xnect.tracking.kinematics import euler_angles
@@ -66,13 +74,24 @@ def hierarchy_text(offsets_m: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
-def motion_rows(people: Sequence[TrackedPerson]) -> np.ndarray:
-    """Consecutive poses of one person → (N, 6 + 3(J−1)) channel values (cm, degrees) in the
-    hierarchy's order (joints depth-first = skeleton order, which is depth-first)."""
+Frame = Literal["world", "camera"]
+FRAMES: tuple[Frame, ...] = ("world", "camera")
+
+
+def motion_rows(people: Sequence[TrackedPerson], frame: Frame = "world") -> np.ndarray:
+    """Consecutive poses of one person → (N, 6 + 3(J−1)) channel values (cm, degrees) in
+    skeleton order, in the given frame (module doc)."""
+    if frame not in FRAMES:
+        raise ValueError(f"frame: expected one of {FRAMES}, got {frame!r}")
     theta = np.stack([p.dofs for p in people])
     ang = euler_angles(theta)  # (N, J, 3) [x, y, z] radians, camera frame
     zxy = np.degrees(np.stack([-ang[..., 2], ang[..., 0], -ang[..., 1]], axis=-1))
-    root = np.stack([p.root_position for p in people]) * 100.0 * _C
+    if frame == "camera":
+        root = np.stack([p.root_position for p in people]) * 100.0 * _C
+    else:
+        root = np.stack([p.world_root_position for p in people]) * 100.0
+        world = Rotation.from_quat(np.stack([p.world_root_rotation for p in people]))
+        zxy[:, 0] = (world * Rotation.from_matrix(np.diag(_C))).as_euler("ZXY", degrees=True)
     return np.concatenate([root, zxy.reshape(len(people), -1)], axis=1)
 
 
@@ -91,9 +110,11 @@ def _depth_first() -> list[int]:
 _ORDER = _depth_first()
 
 
-def bvh_text(people: Sequence[TrackedPerson | None], fps: float) -> str:
-    """One person's frames (None where not seen) → BVH text. Leading/trailing None frames
-    are dropped; inner ones repeat the previous pose."""
+def bvh_text(
+    people: Sequence[TrackedPerson | None], fps: float, frame: Frame = "world"
+) -> str:
+    """One person's frames (None where not seen) → BVH text in ``frame`` (module doc).
+    Leading/trailing None frames are dropped; inner ones repeat the previous pose."""
     if not fps > 0:
         raise ValueError(f"fps: expected > 0, got {fps}")
     idx = [i for i, p in enumerate(people) if p is not None]
@@ -105,7 +126,7 @@ def bvh_text(people: Sequence[TrackedPerson | None], fps: float) -> str:
         last = p if p is not None else last
         assert last is not None
         filled.append(last)
-    rows = motion_rows(filled)
+    rows = motion_rows(filled, frame)
     # Reorder the joint channels depth-first as the hierarchy lists them.
     cols = list(range(6))
     for j in _ORDER[1:]:
@@ -130,12 +151,14 @@ def write_bvh(
     fps: float,
     out_dir: Path | str,
     min_seconds: float = 0.0,
+    frame: Frame = "world",
 ) -> dict[int, Path]:
     """Tracked people of consecutive frames → ``out_dir/person_<id>.bvh`` for each id seen
     for at least ``min_seconds``, and ``out_dir/index.json``: per person its file, first and
     last frame of the input (0-based) and their times in seconds, so the files can be lined
-    up (e.g. Blender's BVH import "Start Frame" = first_frame + 1). Returns id → path. Each
-    file is written to a temporary name and renamed."""
+    up (e.g. Blender's BVH import "Start Frame" = first_frame + 1). ``frame``: "world" (on
+    the floor, default) or "camera" (module doc). Returns id → path. Each file is written to
+    a temporary name and renamed."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seen: dict[int, list[int]] = {}
@@ -150,14 +173,15 @@ def write_bvh(
             continue
         seq = [next((p for p in f if p.id == pid), None) for f in frames]
         path = out / f"person_{pid}.bvh"
-        _write_text(path, bvh_text(seq, fps))
+        _write_text(path, bvh_text(seq, fps, frame))
         paths[pid] = path
         people.append({
             "id": pid, "file": path.name, "first_frame": first, "last_frame": last,
             "start_s": round(first / fps, 4), "end_s": round(last / fps, 4),
             "frames_seen": len(seen[pid]),
         })  # fmt: skip
-    index = {"fps": fps, "frames": len(frames), "min_seconds": min_seconds, "people": people}
+    index = {"fps": fps, "frames": len(frames), "min_seconds": min_seconds, "frame": frame,
+             "people": people}  # fmt: skip
     _write_text(out / INDEX_NAME, json.dumps(index, indent=1) + "\n")
     return paths
 
@@ -287,5 +311,5 @@ def read_bvh(text: str) -> BvhData:
 
 
 def to_camera_frame(positions_cm: np.ndarray) -> np.ndarray:
-    """BVH-axes positions (..., 3) cm → camera frame metres."""
+    """Positions (..., 3) cm of a ``frame="camera"`` file → camera frame metres."""
     return np.asarray(positions_cm * _C / 100.0)

@@ -15,24 +15,61 @@ DEFAULT_HFOV_DEG = 60.0
 
 @dataclass(frozen=True)
 class GroundPlane:
-    """The floor seen by the camera: camera height above the floor (metres, > 0) and the
-    camera's pitch (radians, positive when it looks down). Roll is assumed 0."""
+    """The floor seen by the camera: camera height above the floor (metres, > 0), the camera's
+    pitch (radians, positive when it looks down) and roll (radians, positive when the image
+    turns clockwise, i.e. the floor's up direction leans toward +x in the image).
+
+    It also defines the **world frame** on the floor: origin on the floor straight below the
+    camera, y up (the floor normal), z away from the camera (the optical axis projected onto
+    the floor), x = y × z (to the camera's left, as Kinect's camera space); metres,
+    right-handed. The camera sits at (0, camera_height, 0)."""
 
     camera_height: float
     pitch: float = 0.0
+    roll: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.camera_height > 0:
+        if not (math.isfinite(self.camera_height) and self.camera_height > 0):
             raise ValueError(f"camera_height: expected > 0 metres, got {self.camera_height}")
         if not -math.pi / 2 < self.pitch < math.pi / 2:
             raise ValueError(f"pitch: expected in (-pi/2, pi/2) radians, got {self.pitch}")
+        if not -math.pi / 2 < self.roll < math.pi / 2:
+            raise ValueError(f"roll: expected in (-pi/2, pi/2) radians, got {self.roll}")
+
+    @classmethod
+    def from_up(cls, up: np.ndarray, camera_height: float) -> GroundPlane:
+        """The plane whose upward unit normal, in the camera frame, is ``up`` (3,)."""
+        u = np.asarray(up, np.float64)
+        u = u / np.linalg.norm(u)
+        pitch = math.asin(float(np.clip(-u[2], -1.0, 1.0)))
+        roll = math.atan2(float(u[0]), float(-u[1]))
+        return cls(float(camera_height), pitch, roll)
 
     @property
     def up(self) -> np.ndarray:
         """(3,) unit normal of the floor pointing up, in the camera frame."""
-        c, s = math.cos(self.pitch), math.sin(self.pitch)
-        # World up is -y for a level camera; pitching down by `pitch` tilts it toward -z.
-        return np.array([0.0, -c, -s])
+        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
+        cr, sr = math.cos(self.roll), math.sin(self.roll)
+        # Level camera: up is -y. Pitching down tilts it toward -z; rolling turns it in x/y.
+        return np.array([cp * sr, -cp * cr, -sp])
+
+    @property
+    def world_rotation(self) -> np.ndarray:
+        """(3, 3) rotation taking camera-frame vectors to the world frame (rows: the world's
+        x, y, z axes in camera coordinates)."""
+        y = self.up
+        fwd = np.array([0.0, 0.0, 1.0]) - y[2] * y  # optical axis projected onto the floor
+        z = fwd / np.linalg.norm(fwd)
+        return np.stack([np.cross(y, z), y, z])
+
+    @property
+    def camera_position(self) -> np.ndarray:
+        """(3,) the camera centre in the world frame, metres."""
+        return np.array([0.0, self.camera_height, 0.0])
+
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        """points (..., 3) camera frame → (..., 3) world frame, metres."""
+        return np.asarray(points @ self.world_rotation.T + self.camera_position)
 
     def height_above(self, points: np.ndarray) -> np.ndarray:
         """points (..., 3) camera frame → height above the floor (...,) metres."""

@@ -3,8 +3,11 @@
 Per frame: identity matching (appearance + 2D/3D pose, Hungarian, thresholds, re-id of lost
 tracks) → 1€ filtering of each track's 2D and 3D input → bone lengths averaged over a track's
 first frames → one batched skeleton fit for all people (new tracks: the paper's two-step
-initialisation) → placement in the camera frame through the reprojection term (optionally
-scaled once by the ground plane) → ``TrackedPerson`` per active, visible track.
+initialisation) → placement (``_place``): the floor, given or found from the people's feet
+(``floor.py``), sets each person's distance through its planted foot, fused with the
+reprojection fit's distance by their uncertainties; the root is filtered on the floor in the
+world frame (``roots.py``) → ``TrackedPerson`` per active, visible track, in the camera and
+the world frame.
 """
 
 from __future__ import annotations
@@ -13,11 +16,21 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
-from xnect.tracking.camera import Camera
+from xnect.tracking import roots
+from xnect.tracking.camera import Camera, GroundPlane
 from xnect.tracking.fitting import FitProblem, FitWeights, fit, initialise, translation_from_2d
+from xnect.tracking.floor import (
+    FOOT_HEIGHTS,
+    FOOT_JOINTS,
+    Floor,
+    FloorEstimator,
+    FloorOptions,
+    planted_feet,
+)
 from xnect.tracking.identity import (
     MatchWeights,
     appearance_distance,
@@ -36,11 +49,13 @@ from xnect.tracking.kinematics import (
     rest_lengths,
 )
 from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams
+from xnect.tracking.roots import RootFilterOptions
 
 TENTATIVE, ACTIVE, LOST = "tentative", "active", "lost"
 _PARENT_ARR = np.array(PARENTS)
 _REST_LENGTHS = rest_lengths()
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
+_ROOT_TRACKED, _ROOT_UNCERTAIN = 2, 1
 
 
 @dataclass(frozen=True)
@@ -66,9 +81,17 @@ class TrackerOptions:
     the E2D gradient and grow with distance and noise — on vtest.avi they overlap those of a
     wrong match — while the E3D residual itself separates the two by a factor 2.5.)
     tracked_confidence / inferred_confidence: per-joint tracking state thresholds.
-    filter_2d / filter_3d: 1€ parameters (2D in pixels, 3D in metres). ankle_height: metres
-    above the floor of the ankle joints, for the ground-plane height calibration.
-    appearance_smoothing: σ (bins) of the histogram smoothing (0: raw 30 × 30 histogram)."""
+    filter_2d / filter_3d: 1€ parameters (2D in pixels, 3D in metres).
+    appearance_smoothing: σ (bins) of the histogram smoothing (0: raw 30 × 30 histogram).
+    floor: floor estimation (``floor.py``). roots: the floor-position filter (``roots.py``);
+    root_height: 1€ parameters of the root's height above the floor (metres).
+    place_on_floor: False reports the root as the reprojection fit places it (no distance from
+    the feet, no root filter; the floor is still estimated and the world frame given).
+    size_sigma: relative standard deviation of a person's true size against the fitted one
+    (bone lengths from the 3D prediction), before any floor evidence; size_drift: its
+    per-frame drift. foot_sigma_px / foot_sigma_rel: pixel noise of the planted foot (plus
+    that share of the person's box height); contact_sigma: metres the planted foot's height
+    varies (heel, toe, lift)."""
 
     weights: FitWeights = field(default_factory=FitWeights)
     match: MatchWeights = field(default_factory=MatchWeights)
@@ -96,8 +119,18 @@ class TrackerOptions:
     filter_3d: OneEuroParams = field(
         default_factory=lambda: OneEuroParams(min_cutoff=0.5, beta=1.0, d_cutoff=1.0)
     )
-    ankle_height: float = 0.08
     appearance_smoothing: float = 1.0
+    floor: FloorOptions = field(default_factory=FloorOptions)
+    roots: RootFilterOptions = field(default_factory=RootFilterOptions)
+    root_height: OneEuroParams = field(
+        default_factory=lambda: OneEuroParams(min_cutoff=1.0, beta=0.5, d_cutoff=1.0)
+    )
+    place_on_floor: bool = True
+    size_sigma: float = 0.1
+    size_drift: float = 0.002
+    foot_sigma_px: float = 2.0
+    foot_sigma_rel: float = 0.03
+    contact_sigma: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("retention_s", "coast_s", "appearance_refresh_s", "reid_max_appearance",
@@ -125,6 +158,14 @@ class TrackedPerson:
     score: person score in [0, 1]. scale: the size factor h applied to the bone lengths.
     bone_offsets: (J, 3) metres, the person's skeleton (rest directions × bone lengths × h).
     detection: index of the person in this frame's FramePoses that fed the track.
+    joints_2d are the fitted skeleton's projection before the root filter (they lie on the
+    image evidence); joints_3d and root_position are after it.
+    world_joints: (J, 3) metres in the floor's world frame (``GroundPlane``: y up, floor at
+    y = 0, z away from the camera, x to its left). world_root_position: (3,).
+    world_root_rotation: (4,) quaternion x, y, z, w of the root in the world frame.
+    root_state: 2 tracked, 1 uncertain (the filtered floor position's standard deviation
+    exceeds ``RootFilterOptions.uncertain_m`` or the measurement was rejected). root_sd:
+    that standard deviation, metres.
     """
 
     id: int
@@ -139,6 +180,11 @@ class TrackedPerson:
     scale: float = 1.0
     bone_offsets: np.ndarray = field(default_factory=lambda: np.zeros((NUM_JOINTS, 3)))
     detection: int = -1
+    world_joints: np.ndarray = field(default_factory=lambda: np.zeros((NUM_JOINTS, 3)))
+    world_root_position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    world_root_rotation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
+    root_state: int = _ROOT_TRACKED
+    root_sd: float = 0.0
 
     def __post_init__(self) -> None:
         j = NUM_JOINTS
@@ -151,6 +197,9 @@ class TrackedPerson:
             "dofs": (NUM_DOFS,),
             "tracking_state": (j,),
             "bone_offsets": (j, 3),
+            "world_joints": (j, 3),
+            "world_root_position": (3,),
+            "world_root_rotation": (4,),
         }
         for name, shape in expected.items():
             got = getattr(self, name).shape
@@ -175,7 +224,6 @@ class _Track:
         self.bone_sum = np.zeros(NUM_JOINTS)
         self.bone_count = np.zeros(NUM_JOINTS)
         self.scale = 1.0
-        self.calibrated = False
         self.theta: np.ndarray | None = None
         self.theta_prev: np.ndarray | None = None
         self.bad_frames = 0
@@ -190,6 +238,21 @@ class _Track:
         self.velocity = np.zeros(2)  # px/s of the 2D centre
         self.in_2d = np.zeros((NUM_JOINTS, 2))
         self.in_3d = np.zeros((NUM_JOINTS, 3))
+        # Placement: the floor-position filter (None until started), the root-height filter,
+        # the reported size factor (log), time of the last placement.
+        self.root_x: np.ndarray | None = None
+        self.root_cov = np.zeros((4, 4))
+        self.root_outliers = 0
+        self.root_us = t_us
+        self.f_height = OneEuroFilter(options.root_height)
+        self.log_size: float | None = None
+        self.size_var = 0.0
+
+    def restart_placement(self) -> None:
+        self.root_x = None
+        self.root_outliers = 0
+        self.f_height.reset()
+        self.log_size = None
 
     @property
     def lengths(self) -> np.ndarray:
@@ -218,11 +281,23 @@ class Tracker:
     (appearance, matching, lifecycle, filtering), "stage3_fit" and "stage3_output"."""
 
     def reset(self) -> None:
-        """Forget every track; ids start again from 1."""
+        """Forget every track and the floor evidence; ids start again from 1."""
+        self._floor = FloorEstimator(self.options.floor, self.camera.ground)
         self._tracks: list[_Track] = []
         self._next_id = 1
         self._frames = 0
         self._last_us: int | None = None
+
+    @property
+    def floor(self) -> Floor:
+        """The floor as known after the last update (given, estimated, or the default)."""
+        return self._floor.floor
+
+    @property
+    def floor_found_at(self) -> int | None:
+        """Index of the update at which the estimated floor was first found (None: not yet,
+        or given)."""
+        return self._floor.found_at
 
     @property
     def num_tracks(self) -> int:
@@ -381,7 +456,7 @@ class Tracker:
         clock = self._lap("stage3_fit", clock)
         self._frames += 1
         self._last_us = t_us
-        out = self._people([tr for tr in seen if tr.state == ACTIVE and tr.id is not None])
+        out = self._people([tr for tr in seen if tr.state == ACTIVE and tr.id is not None], t_us)
         self._lap("stage3_output", clock)
         return sorted(out, key=lambda p: p.id)
 
@@ -402,6 +477,7 @@ class Tracker:
             tr.theta_prev = None
             tr.f2d.reset()
             tr.f3d.reset()
+            tr.restart_placement()
 
     def _problem(self, tracks: list[_Track], with_prev: bool) -> FitProblem:
         prev: np.ndarray | None = None
@@ -468,49 +544,16 @@ class Tracker:
                     tr.bone_count[:] = 0.0
                     tr.frames = 0
                     tr.bad_frames = 0
-                    tr.calibrated = False
                     tr.scale = 1.0
+                    tr.restart_placement()
             redo = [tr for tr in old if tr.theta is None]
             if redo:
                 res = initialise(self._problem(redo, with_prev=False), self.camera, opt.weights)
                 for tr, th in zip(redo, clip_to_limits(res.theta), strict=True):
                     tr.theta = th
-        if self.camera.ground is not None:
-            self._calibrate_height(tracks)
 
-    def _calibrate_height(self, tracks: list[_Track]) -> None:
-        """Once per track, when both ankles are confident in one of its first frames: scale the
-        person so that the fitted ankles sit on the floor (the supplement's ground-plane height
-        calibration; scaling the skeleton about the camera centre keeps its projection)."""
-        opt = self.options
-        ground = self.camera.ground
-        assert ground is not None
-        for tr in tracks:
-            if tr.calibrated or tr.theta is None or tr.frames > opt.bone_frames:
-                continue
-            if np.any(tr.conf[_ANKLES] < opt.tracked_confidence):
-                continue
-            foot_px = tr.in_2d[_ANKLES].mean(axis=0)
-            floor = ground.intersect_rays(self.camera.rays(foot_px), height=opt.ankle_height)
-            if not np.all(np.isfinite(floor)):
-                continue
-            pose = forward_kinematics(
-                tr.theta[None], bone_offsets(tr.lengths[None]), np.array([tr.scale])
-            )
-            fitted = pose.positions[0, _ANKLES].mean(axis=0)
-            k = float(np.linalg.norm(floor)) / max(float(np.linalg.norm(fitted)), 1e-6)
-            if not 0.5 < k < 2.0:
-                continue
-            tr.scale *= k
-            tr.theta = tr.theta.copy()
-            tr.theta[0:3] *= k
-            if tr.theta_prev is not None:
-                tr.theta_prev = tr.theta_prev.copy()
-                tr.theta_prev[0:3] *= k
-            tr.calibrated = True
-
-    def _people(self, tracks: list[_Track]) -> list[TrackedPerson]:
-        """TrackedPerson of each given (fitted, id'd) track, one batched FK."""
+    def _people(self, tracks: list[_Track], t_us: int) -> list[TrackedPerson]:
+        """TrackedPerson of each given (fitted, id'd) track: one batched FK, then placement."""
         if not tracks:
             return []
         opt = self.options
@@ -520,28 +563,146 @@ class Tracker:
         pose = forward_kinematics(theta, offsets, scale)
         quats = pose.quaternions()
         px = self.camera.project(pose.positions)
+        placed = self._place(tracks, pose.positions, t_us)
+        world_rot = np.einsum("ab,pbc->pac", placed.plane.world_rotation, pose.world[:, 0])
+        world_q = Rotation.from_matrix(world_rot).as_quat()
+        conf = np.stack([tr.conf for tr in tracks])
+        finite = np.stack([tr.finite_3d for tr in tracks])
+        state = np.where(
+            conf >= opt.tracked_confidence,
+            2,
+            np.where((conf >= opt.inferred_confidence) | finite, 1, 0),
+        ).astype(np.int8)
         out = []
         for i, tr in enumerate(tracks):
             assert tr.id is not None
-            state = np.where(
-                tr.conf >= opt.tracked_confidence,
-                2,
-                np.where((tr.conf >= opt.inferred_confidence) | tr.finite_3d, 1, 0),
-            ).astype(np.int8)
+            dofs = theta[i].copy()
+            dofs[0:3] = placed.camera[i, 0]
             out.append(
                 TrackedPerson(
                     id=tr.id,
-                    joints_3d=pose.positions[i],
+                    joints_3d=placed.camera[i],
                     joints_2d=px[i],
-                    confidence=tr.conf.astype(np.float64),
+                    confidence=conf[i],
                     rotations=quats[i],
-                    root_position=theta[i, 0:3].copy(),
-                    dofs=theta[i].copy(),
-                    tracking_state=state,
+                    root_position=placed.camera[i, 0].copy(),
+                    dofs=dofs,
+                    tracking_state=state[i],
                     score=tr.score,
-                    scale=tr.scale,
-                    bone_offsets=offsets[i] * tr.scale,
+                    scale=float(tr.scale * placed.size[i]),
+                    bone_offsets=offsets[i] * tr.scale * placed.size[i],
                     detection=tr.detection,
+                    world_joints=placed.world[i],
+                    world_root_position=placed.world[i, 0].copy(),
+                    world_root_rotation=world_q[i],
+                    root_state=int(placed.root_state[i]),
+                    root_sd=float(placed.root_sd[i]),
                 )
             )
         return out
+
+    def _place(self, tracks: list[_Track], positions: np.ndarray, t_us: int) -> _Placed:
+        """Place the fitted people (positions (P, J, 3), camera frame, from the reprojection
+        fit) on the floor: feed the floor estimate with their planted feet, take each person's
+        distance from its planted foot where the floor is known (fused with the fit's distance
+        by their variances, in log distance), filter the root on the floor, and express
+        everything in both frames."""
+        opt = self.options
+        n = len(tracks)
+        boxes = np.stack([tr.box for tr in tracks])
+        box_h = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
+        ankles_seen = np.stack([tr.conf[_ANKLES] for tr in tracks]).min(axis=1)
+        # Floor evidence: the fit's own planted feet of people whose ankles are seen.
+        k, _ = planted_feet(positions, self._floor.floor.plane)
+        ev = ankles_seen >= opt.tracked_confidence
+        rows = np.flatnonzero(ev)
+        self._floor.add(positions[rows, FOOT_JOINTS[k[rows]]], FOOT_HEIGHTS[k[rows]],
+                        np.array([tracks[i].id for i in rows], np.int64))  # fmt: skip
+        floor = self._floor.floor
+        plane = floor.plane
+        up, h = plane.up, plane.camera_height
+        # Each person's true size relative to the fit (log), a constant refined by every
+        # floor measurement of its distance; this frame's distance fuses that size with this
+        # frame's floor measurement (the fit's own frame-to-frame jitter: 3 px of box height).
+        log_size = np.array([0.0 if tr.log_size is None else tr.log_size for tr in tracks])
+        var_size = np.array([opt.size_sigma**2 if tr.log_size is None else tr.size_var
+                             for tr in tracks]) + opt.size_drift**2  # fmt: skip
+        var_pred = var_size + (3.0 / box_h) ** 2
+        log_k = log_size.copy()
+        sd_log = np.sqrt(var_pred)
+        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
+        if opt.place_on_floor and self._floor.found:
+            k, _ = planted_feet(positions, plane)
+            foot = positions[np.arange(n), FOOT_JOINTS[k]]
+            c = FOOT_HEIGHTS[k]
+            dist = np.linalg.norm(foot, axis=1)
+            sin_b = -(foot @ up) / np.maximum(dist, 1e-9)  # the foot's angle below the horizon
+            with np.errstate(divide="ignore", invalid="ignore"):
+                log_floor = np.log((c - h) / (foot @ up))
+                cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
+            # The plane's own error is common to every frame and person (and to the sizes
+            # learnt from it), so only the foot's own noise weighs against the fit's.
+            var_floor = (cot_b * foot_px / self.camera.fy) ** 2 + (opt.contact_sigma / (h - c)) ** 2
+            ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
+            m = np.where(ok, log_floor, 0.0)
+            var_floor = np.where(ok, var_floor, 1.0)
+            w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
+            log_k = (w_floor * m + w_pred * log_size) / (w_floor + w_pred)
+            sd_log = 1.0 / np.sqrt(w_floor + w_pred)
+            gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
+            log_size = log_size + gain * (m - log_size)
+            var_size = (1.0 - gain) * var_size
+        for i, tr in enumerate(tracks):
+            tr.log_size, tr.size_var = float(log_size[i]), float(var_size[i])
+        size = np.exp(log_size)
+        kk = np.exp(log_k)
+        rot = plane.world_rotation
+        root_w = plane.to_world(positions[:, 0] * kk[:, None])  # (P, 3)
+        # The floor position: a constant-velocity filter, batched over people.
+        xz = root_w[:, [0, 2]]
+        horiz = np.linalg.norm(xz, axis=1)
+        r = roots.ray_covariance(
+            np.where(horiz[:, None] > 1e-6, xz, [[0.0, 1.0]]),
+            horiz * sd_log + 0.02,
+            horiz * foot_px / self.camera.fx + 0.02,
+        )
+        fresh = np.array([tr.root_x is None for tr in tracks])
+        x = np.stack([tr.root_x if tr.root_x is not None else np.zeros(4) for tr in tracks])
+        cov = np.stack([tr.root_cov for tr in tracks])
+        dt = np.array([(t_us - tr.root_us) * 1e-6 for tr in tracks])
+        x, cov = roots.predict(x, cov, dt, opt.roots)
+        skipped = np.array([tr.root_outliers for tr in tracks])
+        x, cov, outlier = roots.correct(x, cov, xz, r, skipped, opt.roots)
+        x0, cov0 = roots.start(xz, r, opt.roots)
+        restart = fresh | (not opt.place_on_floor)
+        x = np.where(restart[:, None], x0, x)
+        cov = np.where(restart[:, None, None], cov0, cov)
+        outlier &= ~restart
+        t_s = t_us * 1e-6
+        height = np.empty(n)
+        for i, tr in enumerate(tracks):
+            tr.root_x, tr.root_cov, tr.root_us = x[i], cov[i], t_us
+            tr.root_outliers = tr.root_outliers + 1 if outlier[i] else 0
+            height[i] = float(tr.f_height(root_w[i, 1:2], t_s)[0])
+        if not opt.place_on_floor:
+            height = root_w[:, 1]
+        root_f = np.stack([x[:, 0], height, x[:, 1]], axis=1)
+        rel_w = ((positions - positions[:, :1]) * size[:, None, None]) @ rot.T
+        world = root_f[:, None] + rel_w
+        camera = (world - plane.camera_position) @ rot
+        sd = roots.position_sd(cov)
+        state = np.where((sd > opt.roots.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
+        return _Placed(plane, camera, world, size, state, sd)
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """Placement of P people: plane (the floor used); camera / world (P, J, 3) metres; size
+    (P,) factor on the fitted size; root_state (P,) int; root_sd (P,) metres."""
+
+    plane: GroundPlane
+    camera: np.ndarray
+    world: np.ndarray
+    size: np.ndarray
+    root_state: np.ndarray
+    root_sd: np.ndarray

@@ -425,7 +425,10 @@ class ClipRunner:
         for (ts, image), p in zip(frames, poses, strict=True):
             people, tracked = run.tracker.update(image, p, ts)
             h, w = image.shape[:2]
-            result = FrameResult(frame=run.index, timestamp_us=ts, width=w, height=h, people=people)
+            result = FrameResult(
+                frame=run.index, timestamp_us=ts, width=w, height=h, people=people,
+                floor=run.tracker.floor(),
+            )  # fmt: skip
             run.out.write(result.model_dump_json(exclude_none=True) + "\n")
             run.history.append(tracked)
             run.ids.update(int(pp.id) for pp in people if pp.id is not None)

@@ -194,6 +194,7 @@ class InferenceLoop:
             width=w,
             height=h,
             people=people,
+            floor=session.tracker.floor(),
             dropped=session.frames_dropped,
         )
         session.frames_processed += 1

@@ -20,6 +20,7 @@ from xnect.pipeline.types import FramePoses
 from xnect.wire import (
     CameraIn,
     CameraPublic,
+    FloorResult,
     GroundPlane,
     PersonResult,
     SessionOptions,
@@ -79,6 +80,10 @@ class SessionTracker(Protocol):
         """Wire people of this frame, and the tracker's own per-person objects (for BVH)."""
         ...
 
+    def floor(self) -> FloorResult | None:
+        """The floor as known after the last update (None without Stage III)."""
+        ...
+
     def reset(self) -> None: ...
 
 
@@ -98,6 +103,9 @@ class PerFrameTracker:
             people = sorted(people, key=lambda p: -p.score)[: self.max_people]
         return people, []
 
+    def floor(self) -> FloorResult | None:
+        return None
+
     def reset(self) -> None:
         return None
 
@@ -111,14 +119,16 @@ class Stage3Tracker:
         from xnect.tracking.camera import Camera
         from xnect.tracking.camera import GroundPlane as Ground
         from xnect.tracking.tracker import Tracker, TrackerOptions
-        from xnect.tracking.wire import tracked_to_wire
+        from xnect.tracking.wire import floor_to_wire, tracked_to_wire
 
         self._to_wire = tracked_to_wire
+        self._floor_to_wire = floor_to_wire
         floor = (
             None
             if ground is None
-            else Ground(ground.camera_height_m, math.radians(ground.pitch_deg))
-        )
+            else Ground(ground.camera_height_m, math.radians(ground.pitch_deg),
+                        math.radians(ground.roll_deg))
+        )  # fmt: skip
         cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, floor)
         self._tracker = Tracker(cam, tracker_options(TrackerOptions(), options))
         self.max_people = options.max_people
@@ -134,6 +144,9 @@ class Stage3Tracker:
             people = [people[i] for i in keep]
             tracked = [tracked[i] for i in keep]
         return people, tracked
+
+    def floor(self) -> FloorResult | None:
+        return self._floor_to_wire(self._tracker.floor)
 
     def reset(self) -> None:
         self._tracker.reset()

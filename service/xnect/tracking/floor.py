@@ -1,0 +1,247 @@
+"""The floor, found from the feet of the people walking and standing on it.
+
+Evidence: per tracked person and frame, the foot joint (ankle or toe) lowest above the current
+floor estimate, placed by the reprojection fit alone (never by the floor itself, so the
+estimate cannot confirm itself), with the height that joint has above the floor when the foot
+is planted (ankle 8 cm, toe 2 cm). A walking person always has one planted foot.
+
+Fit: the plane's pitch, roll and camera height by robust least squares (scipy's
+``least_squares``, soft-L1 loss) over up to ``max_points`` recent feet. A foot's view ray is
+precise; its distance (from the person's size in the fit) is not, and its error is mostly one
+constant per person (their unknown true size). So each residual is the log ratio of the
+fitted distance to the distance at which the ray meets the plane at the foot's planted height
+(errors along the ray, where they are), less that person's log size error: a random effect
+with prior σ ``size_sigma``, profiled out in closed form (the ridge mean of the person's
+residuals). The plane's tilt then comes from how each person's distance changes as they
+move, its height from the people's sizes on average. Started from a principal-axes plane fit
+when the feet cover an area, and held by weak priors around the stated default (level camera
+1.5 m above the floor): σ 30° pitch, 5° roll, 2 m height. One person walking a straight line
+leaves the roll to the prior. The camera is assumed fixed.
+
+Confidence: how well the fitted plane fixes the distance of the feet it rests on (the
+standard deviation of the log distance along their rays, from the parameters' Gauss-Newton
+covariance scaled by the residuals' robust spread; median over the feet):
+exp(−½ (sd / 5 %)²). What placement uses is that per-ray variance itself. A given plane
+(session option, ``--ground-plane``) is used as is, with confidence 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from xnect.skeleton import JOINT_NAMES
+from xnect.tracking.camera import GroundPlane
+
+FOOT_JOINTS = np.array(
+    [JOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle", "left_toe", "right_toe")]
+)
+FOOT_HEIGHTS = np.array([0.08, 0.08, 0.02, 0.02])  # metres above the floor, foot planted
+
+FloorSource = Literal["default", "estimated", "given"]
+
+
+@dataclass(frozen=True)
+class Floor:
+    """A floor plane and how well it is known.
+
+    plane: the plane (and with it the world frame). covariance: (3, 3) of (pitch rad, roll rad,
+    camera height m). confidence: in [0, 1]; 0 for the default, 1 for a given plane.
+    points: feet the estimate rests on. source: where it comes from."""
+
+    plane: GroundPlane
+    covariance: np.ndarray
+    confidence: float
+    source: FloorSource
+    points: int = 0
+
+    @classmethod
+    def given(cls, plane: GroundPlane) -> Floor:
+        sd = np.array([math.radians(1.0), math.radians(1.0), 0.02 * plane.camera_height])
+        return cls(plane, np.diag(sd**2), 1.0, "given")
+
+    @property
+    def sd(self) -> np.ndarray:
+        """(3,) standard deviations of pitch (rad), roll (rad), camera height (m)."""
+        return np.asarray(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
+
+    def distance_variance(self, rays: np.ndarray, heights: np.ndarray) -> np.ndarray:
+        """Variance (N,) of the log distance at which unit rays (N, 3) meet the plane at
+        ``heights`` (N,) metres above it, from the plane's own uncertainty."""
+        g = log_distance_gradient(self.plane, rays, heights)
+        return np.asarray(np.einsum("na,ab,nb->n", g, self.covariance, g))
+
+
+def log_distance_gradient(plane: GroundPlane, rays: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """(N, 3): ∂ log(distance along each unit ray (N, 3) to the plane at heights (N,)) / ∂
+    (pitch, roll, camera height)."""
+    cp, sp = math.cos(plane.pitch), math.sin(plane.pitch)
+    cr, sr = math.cos(plane.roll), math.sin(plane.roll)
+    d_pitch = np.array([-sp * sr, sp * cr, -cp])
+    d_roll = np.array([cp * cr, cp * sr, 0.0])
+    dot = rays @ plane.up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.stack([-(rays @ d_pitch) / dot, -(rays @ d_roll) / dot,
+                         1.0 / (plane.camera_height - heights)], axis=-1)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FloorOptions:
+    """Floor estimation settings (see the module doc). refit_every: frames between fits while
+    the confidence is below ``settled_confidence``, ``settled_every`` after. found_confidence:
+    the confidence from which the floor places people (depth from their feet)."""
+
+    default: GroundPlane = field(default_factory=lambda: GroundPlane(1.5, 0.0, 0.0))
+    prior_pitch_deg: float = 30.0
+    prior_roll_deg: float = 5.0
+    prior_height_m: float = 2.0
+    depth_sigma: float = 0.05
+    size_sigma: float = 0.1
+    max_points: int = 3000
+    min_points: int = 20
+    refit_every: int = 5
+    settled_every: int = 60
+    settled_confidence: float = 0.9
+    found_confidence: float = 0.5
+    tolerance_distance: float = 0.05
+
+
+def _prior_sd(options: FloorOptions) -> np.ndarray:
+    return np.array([math.radians(options.prior_pitch_deg), math.radians(options.prior_roll_deg),
+                     options.prior_height_m])  # fmt: skip
+
+
+def default_floor(options: FloorOptions) -> Floor:
+    return Floor(options.default, np.diag(_prior_sd(options) ** 2), 0.0, "default")
+
+
+def _up(pitch: np.ndarray | float, roll: np.ndarray | float) -> np.ndarray:
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    return np.array([cp * sr, -cp * cr, -sp])
+
+
+def _principal_plane(points: np.ndarray, offsets: np.ndarray) -> GroundPlane | None:
+    """The least-squares plane through the feet when they cover an area (second principal
+    extent ≥ 0.5 m and a flat third), else None."""
+    c = points.mean(axis=0)
+    _, s, vt = np.linalg.svd(points - c, full_matrices=False)
+    extent = s / math.sqrt(len(points))
+    if extent[1] < 0.5 or extent[2] > 0.5 * extent[1]:
+        return None
+    up = vt[2]
+    h = float(np.mean(offsets - points @ up))
+    if h < 0:
+        up, h = -up, float(np.mean(offsets - points @ -up))
+    if h <= 0 or up[1] >= 0:  # the camera must be above the floor, the floor below the view
+        return None
+    try:
+        return GroundPlane.from_up(up, h)
+    except ValueError:
+        return None
+
+
+def fit_floor(
+    points: np.ndarray, offsets: np.ndarray, people: np.ndarray, options: FloorOptions
+) -> Floor:
+    """Feet (N, 3) camera frame, metres, their planted heights (N,) metres and the person
+    each belongs to (N,) int → Floor."""
+    n = len(points)
+    if n < options.min_points:
+        return default_floor(options)
+    d = options.default
+    start = _principal_plane(points, offsets) or d
+    # Residuals (module doc): log fitted distance − log distance to the plane along the ray −
+    # the person's log size error, in units of depth_sigma (the frame-to-frame noise).
+    dist = np.linalg.norm(points, axis=1)
+    rays = points / np.maximum(dist, 1e-9)[:, None]
+    log_dist = np.log(np.maximum(dist, 1e-6))
+    _, person = np.unique(people, return_inverse=True)
+    count = np.bincount(person)
+    ridge = (options.depth_sigma / options.size_sigma) ** 2
+    prior_sd = _prior_sd(options)
+    prior = np.array([d.pitch, d.roll, d.camera_height])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        below = np.maximum(-(rays @ _up(x[0], x[1])), 1e-3)  # sine of the angle below horizon
+        drop = np.maximum(x[2] - offsets, 1e-3)  # camera height above the planted joint
+        r = log_dist - np.log(drop / below)
+        size = np.bincount(person, weights=r) / (count + ridge)
+        feet = (r - size[person]) / options.depth_sigma
+        return np.concatenate([feet, size / options.size_sigma, (x - prior) / prior_sd])
+
+    x0 = np.array([start.pitch, start.roll, start.camera_height])
+    lim = math.pi / 2 - 1e-3
+    res = least_squares(residuals, x0, loss="soft_l1", f_scale=2.0,
+                        bounds=([-lim, -lim, 0.05], [lim, lim, 50.0]))  # fmt: skip
+    r = res.fun[:n]
+    spread = max(1.0, 1.4826 * float(np.median(np.abs(r))))
+    try:
+        cov = np.linalg.inv(res.jac.T @ res.jac) * spread**2
+    except np.linalg.LinAlgError:
+        cov = np.diag(prior_sd**2)
+    plane = GroundPlane(float(res.x[2]), float(res.x[0]), float(res.x[1]))
+    # Confidence: how well the plane fixes the distance of the feet it was fitted to.
+    g = log_distance_gradient(plane, rays, offsets)
+    sd_dist = float(np.sqrt(np.median(np.einsum("na,ab,nb->n", g, cov, g))))
+    confidence = math.exp(-0.5 * (sd_dist / options.tolerance_distance) ** 2)
+    return Floor(plane, cov, confidence, "estimated", n)
+
+
+class FloorEstimator:
+    """Collects feet frame by frame and refits the floor when due (module doc). With a given
+    plane it only reports that plane."""
+
+    def __init__(self, options: FloorOptions = FloorOptions(), given: GroundPlane | None = None):
+        self.options = options
+        self.given = given
+        self.reset()
+
+    def reset(self) -> None:
+        self._points = np.zeros((self.options.max_points, 3))
+        self._offsets = np.zeros(self.options.max_points)
+        self._people = np.zeros(self.options.max_points, np.int64)
+        self._count = 0  # feet added so far (the buffer keeps the last max_points)
+        self._since_fit = 0
+        self.floor = Floor.given(self.given) if self.given else default_floor(self.options)
+        self.found_at: int | None = None  # frame index at which the floor was first found
+        self._frames = 0
+
+    @property
+    def found(self) -> bool:
+        """The floor is given or estimated well enough to place people by their feet."""
+        return self.floor.confidence >= self.options.found_confidence
+
+    def add(self, feet: np.ndarray, heights: np.ndarray, people: np.ndarray) -> None:
+        """This frame's planted feet (K, 3) camera frame, their heights (K,) and person ids
+        (K,); then refit if due."""
+        self._frames += 1
+        if self.given is not None:
+            return
+        m = self.options.max_points
+        for p, h, who in zip(feet, heights, people, strict=True):
+            i = self._count % m
+            self._points[i], self._offsets[i], self._people[i] = p, h, who
+            self._count += 1
+        self._since_fit += 1
+        o = self.options
+        due = o.settled_every if self.floor.confidence >= o.settled_confidence else o.refit_every
+        if self._since_fit >= due and self._count >= self.options.min_points:
+            k = min(self._count, m)
+            self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o)
+            self._since_fit = 0
+            if self.found_at is None and self.found:
+                self.found_at = self._frames - 1
+
+
+def planted_feet(positions: np.ndarray, plane: GroundPlane) -> tuple[np.ndarray, np.ndarray]:
+    """positions (P, J, 3) camera frame → per person the foot joint lowest above its planted
+    height over ``plane``: its index into FOOT_JOINTS (P,) and its height above the plane
+    minus its planted height (P,) metres."""
+    feet = positions[:, FOOT_JOINTS]
+    above = plane.height_above(feet) - FOOT_HEIGHTS
+    k = np.argmin(above, axis=1)
+    return k, above[np.arange(len(k)), k]

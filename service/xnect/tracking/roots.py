@@ -1,0 +1,120 @@
+"""Steady roots: a constant-velocity Kalman filter of each person's position on the floor.
+
+State per person: floor position (x, z) and velocity (vx, vz) in the world frame (metres,
+m/s), with its 4 × 4 covariance; white-noise acceleration of ``accel_sigma`` m/s² drives the
+prediction, so real walking (≈ 1.4 m/s, turning) is followed while the frame-to-frame depth
+jitter of a monocular fit (large along the view ray, small across it: the measurement
+covariance is given per person) is averaged out. A measurement farther than ``gate`` standard
+deviations from the prediction is skipped (the person coasts on its velocity, e.g. over a
+wrong match) up to ``max_outliers`` frames in a row; a further one is a manoeuvre, taken
+with a widened covariance. The height
+above the floor is filtered apart (a 1€ filter in the tracker), so a jump does not bend the
+floor track. All functions take stacked arrays over P people; no loop over people.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class RootFilterOptions:
+    """accel_sigma: m/s² of the white-noise acceleration. gate: Mahalanobis distance beyond
+    which a measurement is an outlier. max_outliers: outliers skipped in a row before the
+filter takes the next one as a manoeuvre (``correct``); manoeuvre_s: seconds over which
+such a jump is taken as a change of velocity.
+    initial_speed_sigma: m/s, the velocity's standard deviation at a (re)start. uncertain_m:
+    a root whose position standard deviation (largest axis) exceeds this is reported
+    uncertain."""
+
+    accel_sigma: float = 2.0
+    gate: float = 4.0
+    max_outliers: int = 2
+    manoeuvre_s: float = 0.5
+    initial_speed_sigma: float = 1.5
+    uncertain_m: float = 0.25
+
+
+def start(
+    z: np.ndarray, r: np.ndarray, options: RootFilterOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """Measurements z (P, 2) with covariances r (P, 2, 2) → states (P, 4), covariances
+    (P, 4, 4) at rest."""
+    p = z.shape[0]
+    x = np.zeros((p, 4))
+    x[:, 0:2] = z
+    cov = np.zeros((p, 4, 4))
+    cov[:, 0:2, 0:2] = r
+    cov[:, 2, 2] = cov[:, 3, 3] = options.initial_speed_sigma**2
+    return x, cov
+
+
+def predict(
+    x: np.ndarray, cov: np.ndarray, dt: np.ndarray, options: RootFilterOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """States (P, 4), covariances (P, 4, 4), time steps dt (P,) seconds → predicted."""
+    p = x.shape[0]
+    f = np.tile(np.eye(4), (p, 1, 1))
+    f[:, 0, 2] = f[:, 1, 3] = dt
+    q = np.zeros((p, 4, 4))
+    a2 = options.accel_sigma**2
+    for i in (0, 1):  # the discrete white-noise-acceleration model, per axis
+        q[:, i, i] = a2 * dt**4 / 4
+        q[:, i, i + 2] = q[:, i + 2, i] = a2 * dt**3 / 2
+        q[:, i + 2, i + 2] = a2 * dt**2
+    x = np.einsum("pab,pb->pa", f, x)
+    cov = f @ cov @ f.transpose(0, 2, 1) + q
+    return x, cov
+
+
+def correct(
+    x: np.ndarray,
+    cov: np.ndarray,
+    z: np.ndarray,
+    r: np.ndarray,
+    skipped: np.ndarray,
+    options: RootFilterOptions,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted states (P, 4) / covariances (P, 4, 4), measurements z (P, 2) with covariances
+    r (P, 2, 2), and the measurements skipped in a row before this one (P,) → corrected states
+    and covariances, and (P,) bool: this measurement was skipped (the state left as
+    predicted). After ``max_outliers`` skipped in a row the person really moved (a turn, a
+    stop): the covariance is widened by the innovation (position, and velocity over
+    ``manoeuvre_s``) and the measurement taken."""
+    innov = z - x[:, 0:2]
+    s = cov[:, 0:2, 0:2] + r
+    d2 = np.einsum("pa,pab,pb->p", innov, np.linalg.inv(s), innov)
+    outlier = d2 > options.gate**2
+    forced = outlier & (skipped >= options.max_outliers)
+    if forced.any():
+        jump = np.einsum("pa,pb->pab", innov, innov) * forced[:, None, None]
+        cov = cov.copy()
+        cov[:, 0:2, 0:2] += jump
+        cov[:, 2:4, 2:4] += jump / options.manoeuvre_s**2
+        s = cov[:, 0:2, 0:2] + r
+    k = cov[:, :, 0:2] @ np.linalg.inv(s)  # (P, 4, 2)
+    x_new = x + np.einsum("pab,pb->pa", k, innov)
+    cov_new = (np.eye(4) - k @ _H) @ cov
+    cov_new = 0.5 * (cov_new + cov_new.transpose(0, 2, 1))
+    skip = outlier & ~forced
+    return (np.where(skip[:, None], x, x_new), np.where(skip[:, None, None], cov, cov_new), skip)
+
+
+def ray_covariance(
+    direction: np.ndarray, along_sd: np.ndarray, across_sd: np.ndarray
+) -> np.ndarray:
+    """(P, 2, 2) floor-plane covariance of a measurement with standard deviation along_sd (P,)
+    along the horizontal view direction (P, 2) (unit) and across_sd (P,) across it."""
+    u = direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    return (along_sd[:, None, None] ** 2 * np.einsum("pa,pb->pab", u, u)
+            + across_sd[:, None, None] ** 2 * np.einsum("pa,pb->pab", v, v))  # fmt: skip
+
+
+def position_sd(cov: np.ndarray) -> np.ndarray:
+    """(P,) standard deviation of the floor position along its worst axis, metres."""
+    return np.sqrt(np.linalg.eigvalsh(cov[:, 0:2, 0:2])[:, -1])
