@@ -47,13 +47,16 @@ def _stats(values: Sequence[float] | np.ndarray) -> dict[str, float]:
 
 
 def root_motion(
-    frames: Sequence[Sequence[TrackedPerson]], fps: float, min_seconds: float = 3.0
+    frames: Sequence[Sequence[TrackedPerson]],
+    fps: float,
+    min_seconds: float = 3.0,
+    feet_from: int = 0,
 ) -> dict[str, Any]:
     """Tracked people of consecutive frames → for ids seen over ≥ min_seconds: root speeds
     (m/s) between consecutive frames on the floor (world x, z) and in the camera frame (3D),
     the lowest foot's height above its planted height (world, metres) and the share of frames
-    within ± 0.15 m, the root height's spread about each person's median, and the camera-frame
-    root height range."""
+    within ± 0.15 m (over frames from ``feet_from`` on), the root height's spread about each
+    person's median, and the camera-frame root height range."""
     tracks: dict[int, list[tuple[int, TrackedPerson]]] = {}
     for i, people in enumerate(frames):
         for p in people:
@@ -71,7 +74,7 @@ def root_motion(
         step = np.diff(idx) == 1
         floor_v += list(np.linalg.norm(np.diff(world[:, [0, 2]], axis=0), axis=1)[step] * fps)
         cam_v += list(np.linalg.norm(np.diff(cam, axis=0), axis=1)[step] * fps)
-        feet += list((wj[:, FOOT_JOINTS, 1] - FOOT_HEIGHTS).min(axis=1))
+        feet += list((wj[idx >= feet_from][:, FOOT_JOINTS, 1] - FOOT_HEIGHTS).min(axis=1))
         root_dev += list(world[:, 1] - np.median(world[:, 1]))
         cam_y += list(cam[:, 1])
     feet_a, dev_a = np.abs(np.asarray(feet)), np.abs(np.asarray(root_dev))

@@ -116,9 +116,14 @@ def test_world_frame_puts_the_avatar_upright_on_the_floor(
     ground = GroundPlane(3.0, np.radians(25.0))
     rot = ground.world_rotation
     theta = pose_theta(**{k: v for k, v in POSES[name].items() if not k.startswith("root")})
-    body = Rotation.from_euler("ZXY", [POSES[name].get("root_rz", 0.0),
-                                       POSES[name].get("root_rx", 0.0),
-                                       POSES[name].get("root_ry", 0.0)]).as_matrix()
+    body = Rotation.from_euler(
+        "ZXY",
+        [
+            POSES[name].get("root_rz", 0.0),
+            POSES[name].get("root_rx", 0.0),
+            POSES[name].get("root_ry", 0.0),
+        ],
+    ).as_matrix()
     r_cam = rot.T @ np.diag([-1.0, -1.0, 1.0]) @ body  # upright in the world, then the pose
     order = [DOF_LAYOUT.index(n) for n in ("root_rz", "root_rx", "root_ry")]
     theta[order] = Rotation.from_matrix(r_cam).as_euler("ZXY")
@@ -150,10 +155,17 @@ def test_world_frame_puts_the_avatar_upright_on_the_floor(
         up = unity["Head"] - unity["Hips"]
         assert np.degrees(np.arccos(up[1] / np.linalg.norm(up))) < 1.0
         tilted = person_to_vmc(person, bones, frame="camera")
-        cam_up = (unity_fk(tilted.root_position, tilted.root_rotation,
-                           dict(zip(tilted.bone_names, zip(tilted.bone_positions,
-                                                           tilted.bone_rotations,
-                                                           strict=True), strict=True))))
+        cam_up = unity_fk(
+            tilted.root_position,
+            tilted.root_rotation,
+            dict(
+                zip(
+                    tilted.bone_names,
+                    zip(tilted.bone_positions, tilted.bone_rotations, strict=True),
+                    strict=True,
+                )
+            ),
+        )
         d = cam_up["Head"] - cam_up["Hips"]
         assert np.degrees(np.arccos(d[1] / np.linalg.norm(d))) == pytest.approx(25.0, abs=1.0)
 

@@ -8,6 +8,7 @@ people walking). Intrinsics unknown: the default 60° horizontal field of view.
 from __future__ import annotations
 
 import itertools
+import shutil
 from pathlib import Path
 
 import cv2
@@ -186,3 +187,83 @@ def test_person_hidden_by_a_painted_occluder_gets_its_id_back(clip) -> None:
           f"id before {before[-1:]}, during {during}, after {after[:8]}")  # fmt: skip
     assert before and after and not during
     assert after[0] == before[-1]
+
+
+def test_the_floor_is_found_and_walkers_stand_steadily_on_it(clip, tmp_path: Path) -> None:
+    """vtest.avi's pedestrians from a high, tilted camera: the floor is found from their feet
+    within 30 frames (3 s), their roots move on it at walking speeds (the camera-frame roots
+    of the fit alone, Stage III before the floor, for comparison), and their lowest foot stays
+    on it once it is found."""
+    import math
+    from dataclasses import replace
+
+    from xnect_bench.floor import root_motion
+
+    frames, poses, fps = clip
+    h, w = frames[0].shape[:2]
+    runs = {}
+    for name, place in (("floor", True), ("fit_only", False)):
+        tracker = Tracker(Camera.from_fov(w, h), replace(TrackerOptions(), place_on_floor=place))
+        seq = [tracker.update(f, p, 1 + round(i * 1e6 / fps))
+               for i, (f, p) in enumerate(zip(frames, poses, strict=True))]  # fmt: skip
+        runs[name] = (tracker, seq)
+    tracker, seq = runs["floor"]
+    found = tracker.floor_found_at
+    motion = root_motion(seq, fps, min_seconds=3.0, feet_from=found or 0)
+    before = root_motion(runs["fit_only"][1], fps, min_seconds=3.0)
+    floor = tracker.floor
+    print(f"floor found at frame {tracker.floor_found_at}: pitch "
+          f"{math.degrees(floor.plane.pitch):.1f}°, roll {math.degrees(floor.plane.roll):.1f}°, "
+          f"height {floor.plane.camera_height:.2f} m; root speed p95/p99 "
+          f"{motion['root_speed_floor_m_s']} (fit alone {before['root_speed_camera_m_s']}); "
+          f"lowest foot within 0.15 m: {motion['lowest_foot_within_0.15m']}")  # fmt: skip
+    assert floor.source == "estimated" and tracker.floor_found_at is not None
+    assert tracker.floor_found_at <= 30
+    assert 15 < math.degrees(floor.plane.pitch) < 40 and 3 < floor.plane.camera_height < 10
+    assert motion["people_tracked_3s"] >= 3
+    assert motion["root_speed_floor_m_s"]["p95"] <= 3.0
+    assert motion["root_speed_floor_m_s"]["p99"] <= 5.0
+    assert before["root_speed_camera_m_s"]["p95"] > 2 * motion["root_speed_floor_m_s"]["p95"]
+    assert motion["lowest_foot_within_0.15m"] >= 0.85
+
+
+@pytest.mark.skipif(shutil.which("blender") is None, reason="Blender is not installed")
+def test_blender_imports_a_walker_on_the_floor_at_its_start_frame(clip, tmp_path: Path) -> None:
+    """The world-frame BVH of a vtest walker who enters after the start, imported by Blender's
+    own importer at the start frame index.json gives: the action starts there, and the
+    lowest foot stays on Blender's floor (Z = 0) once the floor is found."""
+    import json
+    import subprocess
+
+    from xnect.tracking.bvh import write_bvh
+    from xnect.tracking.floor import FOOT_HEIGHTS
+
+    frames, poses, fps = clip
+    h, w = frames[0].shape[:2]
+    tracker = Tracker(Camera.from_fov(w, h))
+    seq = [tracker.update(f, p, 1 + round(i * 1e6 / fps))
+           for i, (f, p) in enumerate(zip(frames, poses, strict=True))]  # fmt: skip
+    found = tracker.floor_found_at or 0
+    paths = write_bvh(seq, fps, tmp_path / "bvh")
+    index = json.loads((tmp_path / "bvh" / "index.json").read_text())
+    late = [p for p in index["people"] if found <= p["first_frame"] and
+            p["last_frame"] - p["first_frame"] >= 20]  # fmt: skip
+    person = max(late, key=lambda p: p["last_frame"] - p["first_frame"])
+    out = tmp_path / "blender.json"
+    script = Path(__file__).with_name("blender_import.py")
+    subprocess.run(
+        ["blender", "-b", "--factory-startup", "--python", str(script), "--",
+         str(paths[person["id"]]), str(out), str(person["first_frame"] + 1)],
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    res = json.loads(out.read_text())
+    assert res["range"][0] == person["first_frame"] + 1
+    feet = ("left_ankle", "right_ankle", "left_toe", "right_toe")
+    # Blender's Z is the file's Y (up), in the file's centimetres.
+    lowest = np.array([min(heads[n][2] / 100.0 - FOOT_HEIGHTS[k] for k, n in enumerate(feet))
+                       for heads in res["frames"].values()])  # fmt: skip
+    print(f"person {person['id']} from frame {person['first_frame']} ({len(lowest)} frames): "
+          f"lowest foot above the floor median {np.median(lowest):+.3f} m, "
+          f"{np.mean(np.abs(lowest) <= 0.1):.0%} of frames within ± 0.1 m")  # fmt: skip
+    assert abs(float(np.median(lowest))) <= 0.05
+    assert np.mean(np.abs(lowest) <= 0.1) >= 0.85

@@ -110,9 +110,7 @@ def _depth_first() -> list[int]:
 _ORDER = _depth_first()
 
 
-def bvh_text(
-    people: Sequence[TrackedPerson | None], fps: float, frame: Frame = "world"
-) -> str:
+def bvh_text(people: Sequence[TrackedPerson | None], fps: float, frame: Frame = "world") -> str:
     """One person's frames (None where not seen) → BVH text in ``frame`` (module doc).
     Leading/trailing None frames are dropped; inner ones repeat the previous pose."""
     if not fps > 0:

@@ -24,12 +24,12 @@ _H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 @dataclass(frozen=True)
 class RootFilterOptions:
     """accel_sigma: m/s² of the white-noise acceleration. gate: Mahalanobis distance beyond
-    which a measurement is an outlier. max_outliers: outliers skipped in a row before the
-filter takes the next one as a manoeuvre (``correct``); manoeuvre_s: seconds over which
-such a jump is taken as a change of velocity.
-    initial_speed_sigma: m/s, the velocity's standard deviation at a (re)start. uncertain_m:
-    a root whose position standard deviation (largest axis) exceeds this is reported
-    uncertain."""
+        which a measurement is an outlier. max_outliers: outliers skipped in a row before the
+    filter takes the next one as a manoeuvre (``correct``); manoeuvre_s: seconds over which
+    such a jump is taken as a change of velocity.
+        initial_speed_sigma: m/s, the velocity's standard deviation at a (re)start. uncertain_m:
+        a root whose position standard deviation (largest axis) exceeds this is reported
+        uncertain."""
 
     accel_sigma: float = 2.0
     gate: float = 4.0
