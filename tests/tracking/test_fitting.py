@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from _synth import (
     Observed,
     frame_poses,
@@ -85,6 +86,44 @@ def test_lm_converges_in_fewer_iterations_than_gradient_descent() -> None:
     assert results["lm", 3] < results["gd", 100]  # 3 LM steps beat 100 gradient steps
     assert results["lm", 10] <= converged * 1.01
     assert converged <= results["gd", 100]
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.15])
+def test_normal_equations_match_finite_differences_of_the_energy(scale: float) -> None:
+    """The compiled closed-form Jacobians: Jᵀr is half the energy's gradient (central finite
+    differences, every DOF), and at a zero-residual θ JᵀJ is half its Hessian (second
+    differences along random directions), with and without a size factor."""
+    from dataclasses import replace
+
+    from xnect.tracking.fitting import FitWeights, _evaluate
+
+    obs = _six_people(1.0, 0.01, 0.1, 3)
+    prob = replace(_problem(obs), scale=np.full(len(PLACES), scale))
+    w = FitWeights()
+    theta = obs.theta[0] + np.random.default_rng(0).normal(0, 0.02, obs.theta[0].shape)
+    ev = _evaluate(theta, prob, CAM, w, normal=True)
+    eps = 1e-6
+    for d in range(theta.shape[1]):
+        up, down = theta.copy(), theta.copy()
+        up[:, d] += eps
+        down[:, d] -= eps
+        num = (_evaluate(up, prob, CAM, w, False).total
+               - _evaluate(down, prob, CAM, w, False).total) / (2 * eps)  # fmt: skip
+        np.testing.assert_allclose(2 * ev.g[:, d], num, rtol=1e-4, atol=1e-3,
+                                   err_msg=DOF_LAYOUT.names[d])  # fmt: skip
+    exact = _six_people(0.0, 0.0, 0.0, 3)
+    prob0 = replace(_problem(exact), scale=np.ones(len(PLACES)))
+    th0 = exact.theta[0]
+    ev0 = _evaluate(th0, prob0, CAM, w, normal=True)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        v = rng.normal(0, 1, th0.shape)
+        e = 1e-4
+        second = (_evaluate(th0 + e * v, prob0, CAM, w, False).total
+                  + _evaluate(th0 - e * v, prob0, CAM, w, False).total
+                  - 2 * ev0.total) / e**2  # fmt: skip
+        np.testing.assert_allclose(2 * np.einsum("pa,pab,pb->p", v, ev0.h, v), second,
+                                   rtol=1e-3)  # fmt: skip
 
 
 def test_energy_terms_are_zero_at_the_truth_without_noise() -> None:

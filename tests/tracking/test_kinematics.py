@@ -1,5 +1,5 @@
-"""Kinematic skeleton: DOF layout, limits, FK against scipy's Euler convention, closed-form
-Jacobians against finite differences, quaternions, and the served definition."""
+"""Kinematic skeleton: DOF layout, limits, FK against scipy's Euler convention, quaternions,
+and the served definition (the closed-form Jacobians are checked in test_fitting)."""
 
 from __future__ import annotations
 
@@ -14,16 +14,12 @@ from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_OFFSETS
 from xnect.tracking.kinematics import (
     DOF_LAYOUT,
     NUM_DOFS,
-    bone_offsets,
     clip_to_limits,
     euler_angles,
     euler_to_matrix,
     forward_kinematics,
-    jacobian_absolute,
-    jacobian_relative,
     matrix_to_euler,
     matrix_to_quaternion,
-    rest_lengths,
     skeleton_json,
     within_limits,
 )
@@ -90,23 +86,6 @@ def test_local_rotations_follow_scipy_intrinsic_zxy() -> None:
         np.testing.assert_allclose(
             d, np.einsum("pab,b->pa", pose.world[:, p], REST_OFFSETS[j]), atol=1e-12
         )
-
-
-@pytest.mark.parametrize("scale", [1.0, 1.15])
-def test_closed_form_jacobian_matches_finite_differences(scale: float) -> None:
-    p = 3
-    th = _random_theta(p, 2)
-    off = bone_offsets(np.tile(rest_lengths() * 1.03, (p, 1)))
-    s = np.full(p, scale)
-    pose = forward_kinematics(th, off)
-    jac = jacobian_absolute(jacobian_relative(th, pose), s)
-    base = forward_kinematics(th, off, s).positions
-    eps = 1e-6
-    for d in range(NUM_DOFS):
-        t2 = th.copy()
-        t2[:, d] += eps
-        num = (forward_kinematics(t2, off, s).positions - base) / eps
-        np.testing.assert_allclose(jac[:, d], num, atol=2e-5, err_msg=DOF_LAYOUT.names[d])
 
 
 def test_clip_and_within_limits() -> None:

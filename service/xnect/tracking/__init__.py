@@ -4,7 +4,7 @@ Public API:
 - ``tracker.Tracker(camera, options=TrackerOptions())``: ``update(frame_bgr, poses,
   timestamp_us) -> list[TrackedPerson]``, ``reset()``; one instance per stream.
 - ``camera.Camera`` (``from_fov``, ``from_intrinsics``), ``camera.GroundPlane``.
-- ``kinematics``: ``DOF_LAYOUT``, ``forward_kinematics``, ``jacobian_relative``,
+- ``kinematics``: ``DOF_LAYOUT``, ``forward_kinematics``,
   ``skeleton_json()`` (served by ``xnect skeleton``).
 - ``fitting``: ``FitProblem``, ``FitWeights``, ``fit``, ``initialise``.
 - ``one_euro.OneEuroFilter``; ``identity`` (histograms, distances, Hungarian ``assign``).

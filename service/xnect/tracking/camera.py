@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -53,7 +54,7 @@ class GroundPlane:
         # Level camera: up is -y. Pitching down tilts it toward -z; rolling turns it in x/y.
         return np.array([cp * sr, -cp * cr, -sp])
 
-    @property
+    @cached_property
     def world_rotation(self) -> np.ndarray:
         """(3, 3) rotation taking camera-frame vectors to the world frame (rows: the world's
         x, y, z axes in camera coordinates)."""

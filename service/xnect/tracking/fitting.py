@@ -23,16 +23,22 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
+from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+from xnect.tracking import kernels
 from xnect.tracking.camera import Camera
 from xnect.tracking.kinematics import (
+    DOF_AXIS,
+    DOF_JOINT,
     DOF_LAYOUT,
+    JOINT_DOFS,
     NUM_DOFS,
     clip_to_limits,
+    euler_angles,
     forward_kinematics,
-    jacobian_pairs,
     matrix_to_euler,
 )
+
+_PARENTS = np.array(PARENTS, np.int64)
 
 
 @dataclass(frozen=True)
@@ -186,19 +192,17 @@ def _evaluate(
     """Weighted energy terms at θ and, if ``normal``, the Gauss-Newton normal equations
     assembled from the closed-form Jacobians (no residual Jacobian is materialised beyond the
     (P, D, 5J) block of the 3D and 2D terms)."""
-    p = theta.shape[0]
-    pose = forward_kinematics(theta, prob.offsets)
-    rel = pose.positions - theta[:, None, 0:3]
-    cam = theta[:, None, 0:3] + prob.scale[:, None, None] * rel
     s3 = np.sqrt(w.w3d * prob.weight_3d)  # (P, J)
     s2 = np.sqrt(w.w2d * prob.weight_2d)
-    r3 = (rel - prob.target_3d) * s3[..., None]  # (P, J, 3)
-    z = np.maximum(cam[..., 2], 1e-3)
-    xz, yz = cam[..., 0] / z, cam[..., 1] / z
-    r2 = np.stack(
-        [camera.fx * xz + camera.cx - prob.target_2d[..., 0],
-         camera.fy * yz + camera.cy - prob.target_2d[..., 1]], axis=-1
-    ) * s2[..., None]  # fmt: skip
+    # E3D, E2D and their Gauss-Newton blocks in one compiled loop (kernels.data_terms):
+    # per joint the 3D residual x, y, z and the image residual u, v; rotations move the placed
+    # joints t + h·rel through h·∂rel/∂θ with ∂rel/∂θ = ω × (p_i − p_k) over the (DOF,
+    # descendant) pairs; the root translation moves them directly (∂u/∂t = fx/z (1, 0, −x/z)).
+    e3d, e2d, h, g = kernels.data_terms(
+        theta, euler_angles(theta), prob.offsets, _PARENTS, prob.scale, prob.target_3d, s3,
+        prob.target_2d, s2, np.array([camera.fx, camera.fy, camera.cx, camera.cy]), JOINT_DOFS,
+        DOF_JOINT, DOF_AXIS, normal,
+    )  # fmt: skip
     over = (theta - clip_to_limits(theta)) * _LIMITED
     vel = np.where(
         prob.has_prev2[:, None],
@@ -207,8 +211,8 @@ def _evaluate(
     )
     dz = np.where(prob.has_prev, theta[:, _TZ] - prob.theta_prev[:, _TZ], 0.0)
     terms = {
-        "e3d": np.einsum("pja,pja->p", r3, r3),
-        "e2d": np.einsum("pja,pja->p", r2, r2),
+        "e3d": e3d,
+        "e2d": e2d,
         "elim": w.wlim * np.einsum("pd,pd->p", over, over),
         "etemp": w.wtemp * np.einsum("pd,pd->p", vel, vel),
         "edepth": w.wdepth * dz * dz,
@@ -216,28 +220,6 @@ def _evaluate(
     total = terms["e3d"] + terms["e2d"] + terms["elim"] + terms["etemp"] + terms["edepth"]
     if not normal:
         return _Eval(terms, total, None, None)
-    jp = jacobian_pairs(theta, pose)  # (P, N, 3) over (DOF, descendant) pairs
-    # Weighted residual Jacobianᵀ c (P, D, J, 5): per joint the 3D residual x, y, z and the
-    # image residual u, v. Rotations move the placed joints t + h·rel through h·∂rel/∂θ;
-    # the root translation moves them directly (∂u/∂t = fx/z (1, 0, −x/z), ∂v/∂t likewise).
-    iz = 1.0 / z
-    dof, tgt = jp.dof, jp.joint
-    jv = jp.values
-    c = np.zeros((p, NUM_DOFS, NUM_JOINTS, 5))
-    c[:, dof, tgt, 0:3] = jv * s3[:, tgt, None]
-    fu = camera.fx * iz * s2  # (P, J)
-    fv = camera.fy * iz * s2
-    hs = prob.scale[:, None]
-    c[:, dof, tgt, 3] = (fu * hs)[:, tgt] * (jv[..., 0] - xz[:, tgt] * jv[..., 2])
-    c[:, dof, tgt, 4] = (fv * hs)[:, tgt] * (jv[..., 1] - yz[:, tgt] * jv[..., 2])
-    c[:, 0, :, 3] = fu
-    c[:, 2, :, 3] = -fu * xz
-    c[:, 1, :, 4] = fv
-    c[:, 2, :, 4] = -fv * yz
-    r = np.concatenate([r3, r2], axis=-1)  # (P, J, 5)
-    cf = c.reshape(p, NUM_DOFS, 5 * NUM_JOINTS)
-    h = np.matmul(cf, cf.transpose(0, 2, 1))
-    g = np.matmul(cf, r.reshape(p, -1, 1))[..., 0]
     has_t = prob.has_prev | prob.has_prev2
     diag = w.wlim * (over != 0) + (w.wtemp * has_t)[:, None]
     diag[:, _TZ] += w.wdepth * prob.has_prev
@@ -284,20 +266,12 @@ def fit(
     active = np.ones(p, bool)
     it = 0
     for it in range(1, max_iter + 1):
-        gf = np.where(fixed, 0.0, g) if any_fixed else g
         if method == "lm":
             # Marquardt scaling with a floor: redundant directions (e.g. the twists of spine,
             # chest and neck about one axis) have near-zero curvature and would get huge steps.
-            dg = h[:, _DIAG, _DIAG]
-            dg = np.maximum(dg, damping_floor * dg.mean(axis=1, keepdims=True))
-            hd = h.copy()
-            hd[:, _DIAG, _DIAG] += lam[:, None] * dg + 1e-12
-            if any_fixed:
-                hd[:, fixed, :] = 0.0
-                hd[:, :, fixed] = 0.0
-                hd[:, fixed, fixed] = 1.0
-            delta = -np.linalg.solve(hd, gf[..., None])[..., 0]
+            delta = kernels.damped_steps(h, g, lam, damping_floor, fmask, active)
         else:
+            gf = np.where(fixed, 0.0, g) if any_fixed else g
             delta = -step[:, None] * gf / (np.linalg.norm(gf, axis=1, keepdims=True) + 1e-30)
         delta[~active] = 0.0
         # The last iteration needs only the energy (its normal equations would go unused;

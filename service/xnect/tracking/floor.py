@@ -91,8 +91,10 @@ def log_distance_gradient(plane: GroundPlane, rays: np.ndarray, heights: np.ndar
 
 @dataclass(frozen=True)
 class FloorOptions:
-    """Floor estimation settings (see the module doc). refit_every: frames between fits while
-    the confidence is below ``settled_confidence``, ``settled_every`` after. found_confidence:
+    """Floor estimation settings (see the module doc). Until the floor is found a refit is due
+    every ``refit_every`` frames; after, once the feet added since the last fit are
+    ``refit_share`` of the feet held (so the cost per frame stays flat as evidence grows).
+    found_confidence:
     the confidence from which the floor places people (depth from their feet)."""
 
     default: GroundPlane = field(default_factory=lambda: GroundPlane(1.5, 0.0, 0.0))
@@ -103,9 +105,8 @@ class FloorOptions:
     size_sigma: float = 0.1
     max_points: int = 3000
     min_points: int = 20
-    refit_every: int = 5
-    settled_every: int = 60
-    settled_confidence: float = 0.9
+    refit_every: int = 2
+    refit_share: float = 0.25
     found_confidence: float = 0.5
     tolerance_distance: float = 0.05
 
@@ -206,6 +207,7 @@ class FloorEstimator:
         self._people = np.zeros(self.options.max_points, np.int64)
         self._count = 0  # feet added so far (the buffer keeps the last max_points)
         self._since_fit = 0
+        self._new = 0  # feet added since the last fit
         self.floor = Floor.given(self.given) if self.given else default_floor(self.options)
         self.found_at: int | None = None  # frame index at which the floor was first found
         self._frames = 0
@@ -227,12 +229,16 @@ class FloorEstimator:
             self._points[i], self._offsets[i], self._people[i] = p, h, who
             self._count += 1
         self._since_fit += 1
+        self._new += len(feet)
         o = self.options
-        due = o.settled_every if self.floor.confidence >= o.settled_confidence else o.refit_every
-        if self._since_fit >= due and self._count >= self.options.min_points:
+        held = min(self._count, m)
+        due = self._since_fit >= o.refit_every and (
+            not self.found or self._new >= o.refit_share * held
+        )
+        if due and self._count >= o.min_points:
             k = min(self._count, m)
             self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o)
-            self._since_fit = 0
+            self._since_fit = self._new = 0
             if self.found_at is None and self.found:
                 self.found_at = self._frames - 1
 

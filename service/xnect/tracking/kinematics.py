@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_OFFSETS, Skeleton
+from xnect.tracking import kernels
 
 ROTATION_ORDER = "ZXY"
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -138,13 +139,6 @@ DOF_LAYOUT = build_dof_layout()
 NUM_DOFS = DOF_LAYOUT.size
 
 
-def _depth_levels(parents: tuple[int, ...]) -> list[np.ndarray]:
-    depth = np.zeros(len(parents), int)
-    for j, p in enumerate(parents):
-        depth[j] = 0 if p < 0 else depth[p] + 1
-    return [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
-
-
 def _descendants(parents: tuple[int, ...]) -> np.ndarray:
     """(J, J) bool: [a, b] True when b is a strict descendant of a."""
     n = len(parents)
@@ -157,25 +151,26 @@ def _descendants(parents: tuple[int, ...]) -> np.ndarray:
     return m
 
 
-_LEVELS = _depth_levels(PARENTS)
-_PARENT_ARR = np.array(PARENTS)
+_PARENT_ARR = np.array(PARENTS, np.int64)
 _DESC = _descendants(PARENTS)
 _ROT_DOFS = np.flatnonzero(DOF_LAYOUT.kind == 1)
 _ROT_FLAT = DOF_LAYOUT.joint[_ROT_DOFS] * 3 + DOF_LAYOUT.axis[_ROT_DOFS]
-_TRANS_DOFS = np.flatnonzero(DOF_LAYOUT.kind == 0)
-# (D, J) bool: which joints move with each DOF (translation moves all of them).
-DOF_MOVES = np.ones((NUM_DOFS, NUM_JOINTS), bool)
-DOF_MOVES[_ROT_DOFS] = _DESC[DOF_LAYOUT.joint[_ROT_DOFS]]
-# Joints that have children (their rotation matters); leaves keep identity rotations.
-HAS_CHILDREN = _DESC.any(axis=1)
 _pairs = [(d, t) for d in _ROT_DOFS for t in np.flatnonzero(_DESC[DOF_LAYOUT.joint[d]])]
-_PAIR_DOF = np.array([d for d, _ in _pairs])
-_PAIR_TARGET = np.array([t for _, t in _pairs])
-_PAIR_JOINT = DOF_LAYOUT.joint[_PAIR_DOF]
-_PAIR_AXIS = DOF_LAYOUT.axis[_PAIR_DOF]
-_TRANS_JAC = np.zeros((3, NUM_JOINTS, 3))
-for _a in range(3):
-    _TRANS_JAC[_a, :, _a] = 1.0
+
+
+def _joint_dofs() -> np.ndarray:
+    """(J, M) per joint the rotation DOFs that move it (those of its strict ancestors),
+    padded with −1."""
+    rows = [[int(d) for d, t in _pairs if t == j] for j in range(NUM_JOINTS)]
+    out = np.full((NUM_JOINTS, max(len(r) for r in rows)), -1, np.int64)
+    for j, r in enumerate(rows):
+        out[j, : len(r)] = r
+    return out
+
+
+JOINT_DOFS = _joint_dofs()
+DOF_JOINT = DOF_LAYOUT.joint.astype(np.int64)
+DOF_AXIS = DOF_LAYOUT.axis.astype(np.int64)
 
 
 def euler_angles(theta: np.ndarray) -> np.ndarray:
@@ -289,100 +284,17 @@ def forward_kinematics(
             f"forward_kinematics: expected theta ({p}, {NUM_DOFS}) and offsets "
             f"({p}, {NUM_JOINTS}, 3), got {theta.shape} and {offsets.shape}"
         )
-    ang = euler_angles(theta)
-    c, sn = np.cos(ang), np.sin(ang)
-    cx, cy, cz = c[..., 0], c[..., 1], c[..., 2]
-    sx, sy, sz = sn[..., 0], sn[..., 1], sn[..., 2]
-    # R = Rz(z) @ Rx(x) @ Ry(y) in closed form.
-    local = np.empty((p, NUM_JOINTS, 3, 3), theta.dtype)
-    local[..., 0, 0] = cz * cy - sz * sx * sy
-    local[..., 0, 1] = -sz * cx
-    local[..., 0, 2] = cz * sy + sz * sx * cy
-    local[..., 1, 0] = sz * cy + cz * sx * sy
-    local[..., 1, 1] = cz * cx
-    local[..., 1, 2] = sz * sy - cz * sx * cy
-    local[..., 2, 0] = -cx * sy
-    local[..., 2, 1] = sx
-    local[..., 2, 2] = cx * cy
-    # Local axes of the x and y angles: column x of Rz, column y of Rz @ Rx.
-    ax_x = np.stack([cz, sz, np.zeros_like(cz)], axis=-1)
-    ax_y = np.stack([-sz * cx, cz * cx, sx], axis=-1)
-    # Homogeneous transforms: T_child = T_parent @ [[R_child, offset_child], [0, 1]], so one
-    # batched matmul per tree level gives both G_child and p_child.
-    m = np.zeros((p, NUM_JOINTS, 4, 4), theta.dtype)
-    m[..., :3, :3] = local
-    m[:, 1:, :3, 3] = offsets[:, 1:]
-    m[..., 3, 3] = 1.0
-    t = np.empty_like(m)
-    t[:, 0] = m[:, 0]
-    for lev in _LEVELS:
-        t[:, lev] = t[:, _PARENT_ARR[lev]] @ m[:, lev]
-    world = t[..., :3, :3]
-    rel = t[..., :3, 3]
-    # World axis of each Euler angle: z is column z of the parent frame G_p, x is column x of
-    # G_p @ Rz, y is column y of G_p @ Rz @ Rx (the root's parent frame is the camera).
-    gpar = world[:, _PARENT_ARR]
-    gpar[:, 0] = np.eye(3)
-    axes = np.empty_like(local)
-    axes[:, :, 2] = gpar[..., 2]
-    axes[:, :, 0] = np.einsum("pjab,pjb->pja", gpar, ax_x)
-    axes[:, :, 1] = np.einsum("pjab,pjb->pja", gpar, ax_y)
+    # One compiled loop over people and joints (kernels.py): R = Rz(z) @ Rx(x) @ Ry(y) per
+    # joint, G_child = G_parent @ R_child, p_child = p_parent + G_parent @ offset_child, and
+    # the world axis of each Euler angle (z: column z of G_parent, x: G_parent Rz e_x,
+    # y: G_parent Rz Rx e_y; the root's parent frame is the camera).
+    local, world, rel, axes = kernels.forward_kinematics(
+        euler_angles(theta).astype(np.float64), np.ascontiguousarray(offsets, np.float64),
+        _PARENT_ARR,
+    )  # fmt: skip
     s = np.ones(p) if scale is None else scale
     positions = theta[:, None, 0:3] + s[:, None, None] * rel
     return Pose(positions=positions, local=local, world=world, axes=axes)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def jacobian_relative(theta: np.ndarray, pose: Pose) -> np.ndarray:
-    """∂(root-relative joint positions)/∂θ in closed form: (P, D, J, 3), unscaled skeleton.
-
-    For a rotation DOF about world axis ω at joint k: ∂p_i/∂θ = ω × (p_i − p_k) for the
-    descendants i of k, else 0. Root translation does not move root-relative positions.
-    ``pose`` must come from ``forward_kinematics(theta, offsets)`` with scale 1.
-    """
-    p = theta.shape[0]
-    rel = pose.positions - theta[:, None, 0:3]
-    # Only (DOF, descendant joint) pairs are non-zero: compute those and scatter.
-    omega = pose.axes[:, _PAIR_JOINT, _PAIR_AXIS]  # (P, N, 3)
-    arm = rel[:, _PAIR_TARGET] - rel[:, _PAIR_JOINT]  # (P, N, 3)
-    out = np.zeros((p, NUM_DOFS, NUM_JOINTS, 3), theta.dtype)
-    out[:, _PAIR_DOF, _PAIR_TARGET] = _cross(omega, arm)
-    return out
-
-
-@dataclass(frozen=True)
-class PairJacobian:
-    """The non-zero blocks of ∂(root-relative joints)/∂θ for the rotation DOFs: ``values``
-    (P, N, 3) for the N (DOF, descendant joint) pairs ``dof`` (N,) and ``joint`` (N,)."""
-
-    values: np.ndarray
-    dof: np.ndarray
-    joint: np.ndarray
-
-
-def jacobian_pairs(theta: np.ndarray, pose: Pose) -> PairJacobian:
-    """``jacobian_relative`` without its zeros: ω × (p_i − p_k) per (DOF, descendant) pair."""
-    rel = pose.positions - theta[:, None, 0:3]
-    omega = pose.axes[:, _PAIR_JOINT, _PAIR_AXIS]
-    arm = rel[:, _PAIR_TARGET] - rel[:, _PAIR_JOINT]
-    return PairJacobian(_cross(omega, arm), _PAIR_DOF, _PAIR_TARGET)
-
-
-def jacobian_absolute(jac_rel: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
-    """∂(absolute joint positions)/∂θ (P, D, J, 3) from ``jacobian_relative``: rotations scaled
-    by the size factor, root translation the identity on every joint."""
-    out = jac_rel if scale is None else jac_rel * scale[:, None, None, None]
-    if scale is None:
-        out = out.copy()
-    out[:, _TRANS_DOFS] = _TRANS_JAC
-    return out
 
 
 def clip_to_limits(theta: np.ndarray) -> np.ndarray:

@@ -1,0 +1,241 @@
+"""Compiled inner loops of Stage III (numba, cached on disk): forward kinematics and the
+normal equations of the fitting energy's 3D and 2D terms, one loop over people and joints.
+
+They replace numpy expressions whose cost on 1–10 people was the interpreter's, not the
+arithmetic's (about a hundred small array operations per evaluation). The maths is the one
+``kinematics.forward_kinematics`` and ``fitting._evaluate`` document; those functions are the
+only callers, and their tests check these kernels against finite differences and known poses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def _fk_one(
+    angles: np.ndarray,
+    offsets: np.ndarray,
+    parents: np.ndarray,
+    local: np.ndarray,
+    world: np.ndarray,
+    rel: np.ndarray,
+    axes: np.ndarray,
+) -> None:
+    """One person: angles (J, 3) [x, y, z], offsets (J, 3), parents (J,) (parent < child) →
+    fills local, world (J, 3, 3), rel (J, 3) (root-relative, unscaled), axes (J, 3, 3)
+    (world axis of each joint's x, y, z angle)."""
+    nj = angles.shape[0]
+    for j in range(nj):
+        x, y, z = angles[j, 0], angles[j, 1], angles[j, 2]
+        cx, sx, cy, sy, cz, sz = math.cos(x), math.sin(x), math.cos(y), math.sin(y), \
+            math.cos(z), math.sin(z)  # fmt: skip
+        m = local[j]
+        # R = Rz(z) @ Rx(x) @ Ry(y)
+        m[0, 0] = cz * cy - sz * sx * sy
+        m[0, 1] = -sz * cx
+        m[0, 2] = cz * sy + sz * sx * cy
+        m[1, 0] = sz * cy + cz * sx * sy
+        m[1, 1] = cz * cx
+        m[1, 2] = sz * sy - cz * sx * cy
+        m[2, 0] = -cx * sy
+        m[2, 1] = sx
+        m[2, 2] = cx * cy
+        par = parents[j]
+        if par < 0:
+            g = np.eye(3)
+            for a in range(3):
+                rel[j, a] = 0.0
+        else:
+            g = world[par]
+            for a in range(3):
+                rel[j, a] = rel[par, a] + g[a, 0] * offsets[j, 0] + g[a, 1] * offsets[j, 1] \
+                    + g[a, 2] * offsets[j, 2]  # fmt: skip
+        for a in range(3):
+            for b in range(3):
+                world[j, a, b] = g[a, 0] * m[0, b] + g[a, 1] * m[1, b] + g[a, 2] * m[2, b]
+            # z: column z of the parent frame; x: G_p Rz e_x; y: G_p Rz Rx e_y.
+            axes[j, 2, a] = g[a, 2]
+            axes[j, 0, a] = g[a, 0] * cz + g[a, 1] * sz
+            axes[j, 1, a] = -g[a, 0] * sz * cx + g[a, 1] * cz * cx + g[a, 2] * sx
+
+
+@nb.njit(cache=True)
+def forward_kinematics(
+    angles: np.ndarray, offsets: np.ndarray, parents: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """angles (P, J, 3), offsets (P, J, 3), parents (J,) → local, world (P, J, 3, 3), rel
+    (P, J, 3) root-relative unscaled positions, axes (P, J, 3, 3)."""
+    p, nj = angles.shape[0], angles.shape[1]
+    local = np.empty((p, nj, 3, 3))
+    world = np.empty((p, nj, 3, 3))
+    rel = np.empty((p, nj, 3))
+    axes = np.empty((p, nj, 3, 3))
+    for i in range(p):
+        _fk_one(angles[i], offsets[i], parents, local[i], world[i], rel[i], axes[i])
+    return local, world, rel, axes
+
+
+@nb.njit(cache=True)
+def data_terms(
+    theta: np.ndarray,
+    angles: np.ndarray,
+    offsets: np.ndarray,
+    parents: np.ndarray,
+    scale: np.ndarray,
+    target_3d: np.ndarray,
+    s3: np.ndarray,
+    target_2d: np.ndarray,
+    s2: np.ndarray,
+    camera: np.ndarray,
+    joint_dofs: np.ndarray,
+    dof_joint: np.ndarray,
+    dof_axis: np.ndarray,
+    normal: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """E3D and E2D of P people and, if ``normal``, their Gauss-Newton blocks.
+
+    theta (P, D); angles (P, J, 3) its Euler angles; offsets (P, J, 3); scale (P,);
+    target_3d (P, J, 3) with s3 (P, J) √weights; target_2d (P, J, 2) with s2 (P, J);
+    camera (4,) fx, fy, cx, cy; joint_dofs (J, M): per joint the rotation DOFs that move it
+    (padded with −1), dof_joint / dof_axis (D,): each DOF's joint and Euler axis. Returns e3d
+    (P,), e2d (P,), JᵀJ (P, D, D) and Jᵀr (P, D) (zeros when not ``normal``). Residuals per
+    joint: the 3D x, y, z of the unscaled root-relative skeleton and the image u, v of the
+    placed one (t + h·rel); JᵀJ is summed joint by joint over the DOFs that move the joint
+    (the Jacobian is sparse: a joint depends on its ancestors' angles and the translation)."""
+    p, nj, nd = theta.shape[0], angles.shape[1], theta.shape[1]
+    m = joint_dofs.shape[1] + 3
+    fx, fy, cx, cy = camera[0], camera[1], camera[2], camera[3]
+    e3d = np.zeros(p)
+    e2d = np.zeros(p)
+    hh = np.zeros((p, nd, nd))
+    gg = np.zeros((p, nd))
+    local = np.empty((nj, 3, 3))
+    world = np.empty((nj, 3, 3))
+    rel = np.empty((nj, 3))
+    axes = np.empty((nj, 3, 3))
+    r = np.empty(5)
+    dofs = np.empty(m, np.int64)
+    vals = np.zeros((m, 5))
+    for i in range(p):
+        _fk_one(angles[i], offsets[i], parents, local, world, rel, axes)
+        h = scale[i]
+        hi, gi = hh[i], gg[i]
+        for j in range(nj):
+            for a in range(3):
+                r[a] = (rel[j, a] - target_3d[i, j, a]) * s3[i, j]
+            px = theta[i, 0] + h * rel[j, 0]
+            py = theta[i, 1] + h * rel[j, 1]
+            z = max(theta[i, 2] + h * rel[j, 2], 1e-3)
+            xz, yz = px / z, py / z
+            r[3] = (fx * xz + cx - target_2d[i, j, 0]) * s2[i, j]
+            r[4] = (fy * yz + cy - target_2d[i, j, 1]) * s2[i, j]
+            e3d[i] += r[0] ** 2 + r[1] ** 2 + r[2] ** 2
+            e2d[i] += r[3] ** 2 + r[4] ** 2
+            if not normal:
+                continue
+            fu, fv = fx / z * s2[i, j], fy / z * s2[i, j]
+            # The root translation moves the placed joint directly: ∂u/∂t = fx/z (1, 0, −x/z).
+            n = 3
+            for a in range(3):
+                dofs[a] = a
+                for c in range(5):
+                    vals[a, c] = 0.0
+            vals[0, 3], vals[2, 3] = fu, -fu * xz
+            vals[1, 4], vals[2, 4] = fv, -fv * yz
+            for u in range(joint_dofs.shape[1]):
+                d = joint_dofs[j, u]
+                if d < 0:
+                    break
+                k, a = dof_joint[d], dof_axis[d]
+                w0, w1, w2 = axes[k, a, 0], axes[k, a, 1], axes[k, a, 2]
+                d0, d1, d2 = rel[j, 0] - rel[k, 0], rel[j, 1] - rel[k, 1], rel[j, 2] - rel[k, 2]
+                j0, j1, j2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
+                dofs[n] = d
+                vals[n, 0] = j0 * s3[i, j]
+                vals[n, 1] = j1 * s3[i, j]
+                vals[n, 2] = j2 * s3[i, j]
+                vals[n, 3] = fu * h * (j0 - xz * j2)
+                vals[n, 4] = fv * h * (j1 - yz * j2)
+                n += 1
+            for u in range(n):
+                du = dofs[u]
+                gi[du] += vals[u, 0] * r[0] + vals[u, 1] * r[1] + vals[u, 2] * r[2] \
+                    + vals[u, 3] * r[3] + vals[u, 4] * r[4]  # fmt: skip
+                for v in range(u, n):
+                    dv = dofs[v]
+                    x = vals[u, 0] * vals[v, 0] + vals[u, 1] * vals[v, 1] \
+                        + vals[u, 2] * vals[v, 2] + vals[u, 3] * vals[v, 3] \
+                        + vals[u, 4] * vals[v, 4]  # fmt: skip
+                    hi[du, dv] += x
+                    if dv != du:
+                        hi[dv, du] += x
+    return e3d, e2d, hh, gg
+
+
+@nb.njit(cache=True)
+def damped_steps(
+    h: np.ndarray,
+    g: np.ndarray,
+    lam: np.ndarray,
+    damping_floor: float,
+    free: np.ndarray,
+    active: np.ndarray,
+) -> np.ndarray:
+    """Levenberg–Marquardt steps of P people: solve (H + λ·diag(max(H_dd, floor·mean H_dd)))
+    δ = −g over the ``free`` DOFs (D,) bool (the others stay 0), for ``active`` (P,) people.
+    h (P, D, D), g (P, D), lam (P,) → δ (P, D)."""
+    p, nd = g.shape
+    idx = np.flatnonzero(free)
+    k = idx.size
+    out = np.zeros((p, nd))
+    a = np.empty((k, k))
+    b = np.empty(k)
+    for i in range(p):
+        if not active[i]:
+            continue
+        mean = 0.0
+        for d in range(nd):
+            mean += h[i, d, d]
+        mean /= nd
+        for u in range(k):
+            for v in range(k):
+                a[u, v] = h[i, idx[u], idx[v]]
+            dd = max(h[i, idx[u], idx[u]], damping_floor * mean)
+            a[u, u] += lam[i] * dd + 1e-12
+            b[u] = -g[i, idx[u]]
+        _cholesky_solve(a, b)
+        for u in range(k):
+            out[i, idx[u]] = b[u]
+    return out
+
+
+@nb.njit(cache=True)
+def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> None:
+    """Solve a x = b in place for a symmetric positive definite a (K, K): a becomes its
+    Cholesky factor L (lower), b becomes x."""
+    k = a.shape[0]
+    for j in range(k):
+        s = a[j, j]
+        for q in range(j):
+            s -= a[j, q] * a[j, q]
+        d = math.sqrt(max(s, 1e-300))
+        a[j, j] = d
+        for i in range(j + 1, k):
+            s = a[i, j]
+            for q in range(j):
+                s -= a[i, q] * a[j, q]
+            a[i, j] = s / d
+    for i in range(k):  # L y = b
+        s = b[i]
+        for q in range(i):
+            s -= a[i, q] * b[q]
+        b[i] = s / a[i, i]
+    for i in range(k - 1, -1, -1):  # Lᵀ x = y
+        s = b[i]
+        for q in range(i + 1, k):
+            s -= a[q, i] * b[q]
+        b[i] = s / a[i, i]
