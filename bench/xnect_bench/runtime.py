@@ -876,10 +876,20 @@ def bench_all(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def bench_stage3(args: argparse.Namespace) -> dict[str, Any]:
+    """``--people 10`` (default) for one count, ``--people 1-10`` for the curve."""
     from xnect_bench.stage3 import run
 
-    people = parse_counts(getattr(args, "people", None) or "10")[-1]
-    return run(people=people, frames=max(args.frames, 10))
+    counts = parse_counts(getattr(args, "people", None) or "10")
+    frames = max(args.frames, 10)
+    if len(counts) == 1:
+        return run(people=counts[0], frames=frames)
+    curve = [run(people=n, frames=frames) for n in counts]
+    return {
+        "benchmark": "stage3_curve",
+        "frames": frames,
+        "total_ms_p50": {str(r["people"]): r["total_ms"]["p50"] for r in curve},
+        "runs": curve,
+    }
 
 
 def bench_floor(args: argparse.Namespace) -> dict[str, Any]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import threading
 import time
@@ -25,7 +26,7 @@ from xnect_client import (
     ServerUnreachableError,
 )
 from xnect_client.cli import main as cli_main
-from xnect_client.vmc import BoneMap, person_to_vmc, positions_to_unity
+from xnect_client.vmc import BoneMap, person_to_vmc, positions_to_unity, world_axes
 
 NUM_JOINTS = 28
 
@@ -306,7 +307,8 @@ def test_vmc_pose_of_real_tracked_people_matches_their_joints(
     server: LiveServer, frames: list[np.ndarray]
 ) -> None:
     """Stage III's rotations of real people, converted for VMC, drive a Unity humanoid whose
-    bones point where the tracked joints are (Unity frame), for every person and bone."""
+    bones point where the tracked joints are (Unity frame), for every person and bone, in the
+    world frame on the floor (default) and in the camera frame."""
     h, w = frames[0].shape[:2]
     with Client(server.url) as client:
         skeleton = client.skeleton()
@@ -317,14 +319,19 @@ def test_vmc_pose_of_real_tracked_people_matches_their_joints(
     names = skeleton.names
     people = [p for r in results for p in r.people]
     assert people, "nobody tracked in 10 frames of vtest.avi"
-    for mirror in (False, True):
+    assert all(p.world_joints_3d is not None for p in people)
+    for mirror, frame in itertools.product((False, True), ("world", "camera")):
         bones = BoneMap.from_skeleton(skeleton, mirror=mirror)
         for person in people:
-            pose = person_to_vmc(person, bones)
+            pose = person_to_vmc(person, bones, frame=frame)
             sent = dict(zip(pose.bone_names, zip(pose.bone_positions, pose.bone_rotations,
                                                  strict=True), strict=True))  # fmt: skip
             world = unity_fk(pose.root_position, pose.root_rotation, sent)
-            joints = positions_to_unity(person.joints_3d_array(), mirror)
+            joints = (
+                world_axes(mirror) * np.asarray(person.world_joints_3d)
+                if frame == "world"
+                else positions_to_unity(person.joints_3d_array(), mirror)
+            )
             for bone, parent in UNITY_PARENT.items():
                 if parent is None:
                     continue

@@ -120,6 +120,14 @@ def test_viewer_draws_a_live_session(
             palette = page.evaluate(
                 "() => [...Array(40).keys()].map((i) => window.xnectViewer.colorOf(i))"
             )
+            # Once the floor is found from the walkers' feet, the grid is that floor (y = 0 of
+            # the world frame the skeletons are drawn in).
+            floor = page.wait_for_function(
+                "() => { const f = window.xnectViewer.floor();"
+                " return f && f.confidence >= 0.5 ? f : null; }", timeout=120_000,
+            ).json_value()  # fmt: skip
+            page.wait_for_timeout(200)
+            grid_y = page.evaluate("window.xnectViewer.grid.position.y")
             listed = page.locator("#sessions li").all_inner_texts()
             state = page.locator("#state").inner_text()
             before = page.evaluate("window.xnectViewer.camera.position.toArray()")
@@ -147,6 +155,7 @@ def test_viewer_draws_a_live_session(
         shutil.copy(tmp_path / "viewer_people.png", Path(keep) / "viewer_people.png")
     assert not [c for c in console if c.startswith(("pageerror", "error"))], console
     assert state == "live"
+    assert floor["source"] == "estimated" and grid_y == 0, (floor, grid_y)
     assert visible["inside"] == visible["total"] > 0, visible
     assert len(set(palette)) == 40 and palette[14] != palette[22]
     assert any(session.id in text for text in listed), listed  # type: ignore[attr-defined]

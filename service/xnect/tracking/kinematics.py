@@ -211,29 +211,9 @@ def matrix_to_euler(r: np.ndarray) -> np.ndarray:
 
 def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
     """r (..., 3, 3) rotation matrices → unit quaternions (..., 4) x, y, z, w with w ≥ 0
-    (Shepperd's method: the branch on the largest of w², x², y², z² keeps it stable)."""
-    m = r.reshape(-1, 3, 3)
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], axis=1)
-    k = np.argmax(cand, axis=1)
-    q = np.empty((m.shape[0], 4))
-    # w largest
-    s = np.sqrt(np.maximum(1.0 + tr, 1e-12)) * 2
-    qw = np.stack([(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
-                   (m[:, 1, 0] - m[:, 0, 1]) / s, 0.25 * s], axis=1)  # fmt: skip
-    s = np.sqrt(np.maximum(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1e-12)) * 2
-    qx = np.stack([0.25 * s, (m[:, 0, 1] + m[:, 1, 0]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s,
-                   (m[:, 2, 1] - m[:, 1, 2]) / s], axis=1)  # fmt: skip
-    s = np.sqrt(np.maximum(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2], 1e-12)) * 2
-    qy = np.stack([(m[:, 0, 1] + m[:, 1, 0]) / s, 0.25 * s, (m[:, 1, 2] + m[:, 2, 1]) / s,
-                   (m[:, 0, 2] - m[:, 2, 0]) / s], axis=1)  # fmt: skip
-    s = np.sqrt(np.maximum(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1], 1e-12)) * 2
-    qz = np.stack([(m[:, 0, 2] + m[:, 2, 0]) / s, (m[:, 1, 2] + m[:, 2, 1]) / s, 0.25 * s,
-                   (m[:, 1, 0] - m[:, 0, 1]) / s], axis=1)  # fmt: skip
-    q = np.select([k[:, None] == 3, k[:, None] == 0, k[:, None] == 1], [qw, qx, qy], qz)
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return q.reshape(*r.shape[:-2], 4)
+    (scipy's ``Rotation``, canonical form)."""
+    q = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_quat(canonical=True)
+    return np.asarray(q).reshape(*r.shape[:-2], 4)
 
 
 @dataclass(frozen=True)

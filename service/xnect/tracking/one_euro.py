@@ -61,27 +61,53 @@ class OneEuroFilter:
         return None if self._x is None else self._x.copy()
 
     def __call__(self, x: np.ndarray, t: float) -> np.ndarray:
-        x = np.asarray(x, np.float64)
-        if self._x is None or self._t is None or self._dx is None:
-            self._x = np.where(np.isfinite(x), x, 0.0)
-            self._dx = np.zeros_like(self._x)
-            self._t = t
-            return self._x.copy()
-        if x.shape != self._x.shape:
-            raise ValueError(
-                f"OneEuroFilter: expected an array of shape {self._x.shape}, got {x.shape}"
-            )
-        dt = t - self._t
-        if not dt > 0:
-            dt = self._dt
-        self._dt = dt
-        self._t = t
-        x = np.where(np.isfinite(x), x, self._x)
-        p = self.params
-        dx = (x - self._x) / dt
-        a_d = smoothing_factor(dt, p.d_cutoff)
-        self._dx = a_d * dx + (1.0 - a_d) * self._dx
-        cutoff = p.min_cutoff + p.beta * np.abs(self._dx)
-        a = smoothing_factor(dt, cutoff)
-        self._x = a * x + (1.0 - a) * self._x
-        return self._x.copy()
+        return filter_many([self], np.asarray(x, np.float64)[None], t)[0]
+
+
+def _step(
+    x: np.ndarray, prev: np.ndarray, prev_dx: np.ndarray, dt: np.ndarray, p: OneEuroParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """One 1€ step of stacked filters: x, prev, prev_dx (N, ...), dt (N, ...) broadcastable
+    → filtered x and its low-passed speed."""
+    dx = (x - prev) / dt
+    a_d = smoothing_factor(dt, p.d_cutoff)  # type: ignore[arg-type]
+    dx = a_d * dx + (1.0 - a_d) * prev_dx
+    a = smoothing_factor(dt, p.min_cutoff + p.beta * np.abs(dx))  # type: ignore[arg-type]
+    return a * x + (1.0 - a) * prev, dx
+
+
+def filter_many(filters: list[OneEuroFilter], x: np.ndarray, t: float) -> np.ndarray:
+    """Step each filter with its row of x (N, ...) at time t (seconds): one vectorised update
+    for the filters that have state (all must share their params), a start for the others.
+    The same result as calling each filter on its row. Returns (N, ...) float64."""
+    x = np.asarray(x, np.float64)
+    out = np.empty_like(x)
+    going = [i for i, f in enumerate(filters) if f._x is not None]
+    for i, f in enumerate(filters):
+        if f._x is None:
+            f._x = np.where(np.isfinite(x[i]), x[i], 0.0)
+            f._dx = np.zeros_like(f._x)
+            f._t = t
+            out[i] = f._x
+    if not going:
+        return out
+    params = filters[going[0]].params
+    if any(filters[i].params != params for i in going):
+        raise ValueError("filter_many: the filters must share their parameters")
+    prev = np.stack([filters[i]._x for i in going])  # type: ignore[misc]
+    if prev.shape[1:] != x.shape[1:]:
+        raise ValueError(
+            f"OneEuroFilter: expected an array of shape {prev.shape[1:]}, got {x.shape[1:]}"
+        )
+    prev_dx = np.stack([filters[i]._dx for i in going])  # type: ignore[misc]
+    dt = np.array([t - filters[i]._t for i in going])  # type: ignore[operator]
+    last = np.array([filters[i]._dt for i in going])
+    dt = np.where(dt > 0, dt, last)  # a repeated or earlier timestamp: the previous dt
+    xs = x[going]
+    xs = np.where(np.isfinite(xs), xs, prev)
+    new, new_dx = _step(xs, prev, prev_dx, dt.reshape(-1, *([1] * (x.ndim - 1))), params)
+    for k, i in enumerate(going):
+        f = filters[i]
+        f._x, f._dx, f._t, f._dt = new[k], new_dx[k], t, float(dt[k])
+        out[i] = new[k]
+    return out

@@ -48,7 +48,7 @@ from xnect.tracking.kinematics import (
     forward_kinematics,
     rest_lengths,
 )
-from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams
+from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams, filter_many
 from xnect.tracking.roots import RootFilterOptions
 
 TENTATIVE, ACTIVE, LOST = "tentative", "active", "lost"
@@ -444,13 +444,22 @@ class Tracker:
                 ok = fin3[d] & fin3[d][np.maximum(_PARENT_ARR, 0)] & (_PARENT_ARR >= 0)
                 tr.bone_sum += np.where(ok, bones, 0.0)
                 tr.bone_count += ok
-            tr.in_2d = tr.f2d(np.where(np.isfinite(j2d[d]), j2d[d], np.nan), t_s)
-            tr.in_3d = tr.f3d(np.where(fin3[d][:, None], j3d_rel[d], np.nan), t_s)
             if tr.state == TENTATIVE and (tr.hits >= opt.min_hits or self._frames == 0):
                 tr.state = ACTIVE
             if tr.state == ACTIVE and tr.id is None:
                 tr.id = self._new_id()
 
+        # 1€ filtering of each seen track's 2D and 3D input, one vectorised step for all.
+        if seen:
+            rows = np.array([det_for[id(tr)] for tr in seen])
+            in_2d = filter_many(
+                [tr.f2d for tr in seen], np.where(np.isfinite(j2d[rows]), j2d[rows], np.nan), t_s
+            )
+            in_3d = filter_many(
+                [tr.f3d for tr in seen], np.where(fin3[rows][..., None], j3d_rel[rows], np.nan), t_s
+            )
+            for k, tr in enumerate(seen):
+                tr.in_2d, tr.in_3d = in_2d[k], in_3d[k]
         clock = self._lap("stage3_identity", clock)
         self._fit(seen)
         clock = self._lap("stage3_fit", clock)
@@ -679,11 +688,10 @@ class Tracker:
         cov = np.where(restart[:, None, None], cov0, cov)
         outlier &= ~restart
         t_s = t_us * 1e-6
-        height = np.empty(n)
+        height = filter_many([tr.f_height for tr in tracks], root_w[:, 1:2], t_s)[:, 0]
         for i, tr in enumerate(tracks):
             tr.root_x, tr.root_cov, tr.root_us = x[i], cov[i], t_us
             tr.root_outliers = tr.root_outliers + 1 if outlier[i] else 0
-            height[i] = float(tr.f_height(root_w[i, 1:2], t_s)[0])
         if not opt.place_on_floor:
             height = root_w[:, 1]
         root_f = np.stack([x[:, 0], height, x[:, 1]], axis=1)

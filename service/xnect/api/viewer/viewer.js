@@ -60,7 +60,8 @@ scene.add(new THREE.AmbientLight(0xffffff, 1.2));
 const grid = new THREE.GridHelper(10, 20, 0x3a4552, 0x252c34);
 grid.position.set(0, -1.0, -4);
 scene.add(grid);
-scene.add(new THREE.AxesHelper(0.3)); // the real camera at the origin
+const cameraMark = new THREE.AxesHelper(0.3); // the real camera (at its height on the floor)
+scene.add(cameraMark);
 const people = new THREE.Group();
 scene.add(people);
 const jointGeometry = new THREE.SphereGeometry(0.025, 10, 8);
@@ -89,9 +90,21 @@ function label(text, color) {
   return sprite;
 }
 
+// The floor, once the server knows it (given, or found from the people's feet).
+let lastFloor = null;
+function floorKnown(result) {
+  return result.floor && (result.floor.source === "given" || result.floor.confidence >= 0.5);
+}
+
 function placed(person, index, result) {
-  // (J, 3) in scene coordinates. Root-relative people (no Stage III) get a nominal depth of
-  // 3 m and their 2D pelvis position for x, so several are not drawn on top of each other.
+  // (J, 3) in scene coordinates (three.js: y up, the view looking along -z). With the floor
+  // known, the world frame on it (x left, y up, z away from the camera: scene (-x, y, -z),
+  // the floor at y = 0); else the camera frame (scene (x, -y, -z), the camera at the
+  // origin). Root-relative people (no Stage III) get a nominal depth of 3 m and their 2D
+  // pelvis position for x, so several are not drawn on top of each other.
+  if (floorKnown(result) && person.world_joints_3d) {
+    return person.world_joints_3d.map(([x, y, z]) => new THREE.Vector3(-x, y, -z));
+  }
   const j3 = person.joints_3d;
   let off = [0, 0, 0];
   if (person.root_relative) {
@@ -162,7 +175,8 @@ function frameView(result) {
     controls.target.lerp(sphere.center, 0.2);
     camera.position.lerp(goal, 0.2);
   }
-  grid.position.set(controls.target.x, floor, controls.target.z);
+  grid.position.set(controls.target.x, floorKnown(result) ? 0 : floor, controls.target.z);
+  if (floorKnown(result)) cameraMark.position.set(0, result.floor.height_m, 0);
   controls.update();
 }
 
@@ -259,6 +273,7 @@ function onResult(result) {
     const fps = ((stamps.length - 1) * 1000) / (stamps[stamps.length - 1] - stamps[0]);
     $("rate").textContent = `${fps.toFixed(1)} /s`;
   }
+  lastFloor = result.floor ?? null;
   drawPeople3d(result);
   drawPeople2d(result);
   frameView(result);
@@ -320,7 +335,8 @@ $("refresh").addEventListener("click", listSessions);
 $("session-id").value = params.get("session") ?? "";
 $("session-token").value = params.get("token") ?? "";
 window.xnectViewer = {
-  counts: () => ({ ...counts }), scene, camera, controls, people, colorOf, visibleJoints,
+  counts: () => ({ ...counts }), scene, camera, controls, people, colorOf, visibleJoints, grid,
+  floor: () => lastFloor,
 };
 animate();
 try {
