@@ -9,7 +9,7 @@ keep people standing steadily on it?
 - ``video``: a real video through Stage I–III as ``xnect process`` runs it (``vtest.avi`` by
   default): the frame at which the floor was found, its pitch and height, root speeds on the
   floor and camera-frame root speeds of people tracked ≥ 3 s, and how near the floor their
-  lowest foot stays.
+  lowest foot stays; beside it the reprojection fit alone (``fit_only``) on the same poses.
 Prints JSON; timings are not the point here.
 """
 
@@ -240,20 +240,30 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     height, width = first.image.shape[:2]
     settings = Settings.model_validate({"host": "127.0.0.1"})
     stream = PersonStream(ScheduleOptions.from_settings(settings))
-    tracker = Tracker(Camera.from_fov(width, height, fov_deg))
-    frames: list[list[TrackedPerson]] = []
+    cam = Camera.from_fov(width, height, fov_deg)
+    trackers = {
+        "floor": Tracker(cam),
+        "fit_only": Tracker(cam, replace(TrackerOptions(), place_on_floor=False)),
+    }
+    frames: dict[str, list[list[TrackedPerson]]] = {k: [] for k in trackers}
     for frame in iter_frames(path):
         prior, plan = stream.next()
         (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
         stream.update(poses)
-        frames.append(tracker.update(frame.image, poses, frame.timestamp_us))
+        for name, tracker in trackers.items():  # the same poses into both
+            frames[name].append(tracker.update(frame.image, poses, frame.timestamp_us))
     fps = info.fps or 25.0
+    before = root_motion(frames["fit_only"], fps)
     return {
         "video": path.name,
-        "frames": len(frames),
+        "frames": len(frames["floor"]),
         "fps": fps,
-        "floor": _floor_json(tracker),
-        **root_motion(frames, fps),
+        "floor": _floor_json(trackers["floor"]),
+        **root_motion(frames["floor"], fps),
+        "fit_only": {
+            k: before[k]
+            for k in ("root_speed_camera_m_s", "lowest_foot_within_0.15m", "camera_root_y_range_m")
+        },
     }
 
 

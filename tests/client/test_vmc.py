@@ -30,6 +30,14 @@ from xnect_client.vmc import (
 CAMERA_POSITION = (0.0, 1.2, 0.0)
 
 
+def driver(joint: str, mirror: bool) -> str:
+    """The joint that drives a bone named after ``joint`` (its other side when mirrored)."""
+    if mirror and joint.startswith(("left_", "right_")):
+        side, rest = joint.split("_", 1)
+        return ("right_" if side == "left" else "left_") + rest
+    return joint
+
+
 @pytest.fixture(scope="module")
 def skeleton() -> SkeletonInfo:
     return SkeletonInfo.model_validate(skeleton_json())
@@ -91,10 +99,7 @@ def test_unity_fk_reproduces_the_person(
     joints = person.joints_3d_array()
     names = skeleton.names
     for bone, joint in BONE_JOINT.items():
-        source = joint
-        if mirror and joint.startswith(("left_", "right_")):
-            side, rest = joint.split("_", 1)
-            source = ("right_" if side == "left" else "left_") + rest
+        source = driver(joint, mirror)
         expected = np.array(CAMERA_POSITION) + positions_to_unity(
             joints[names.index(source)], mirror
         )
@@ -143,10 +148,7 @@ def test_world_frame_puts_the_avatar_upright_on_the_floor(
     unity = unity_fk(vmc.root_position, vmc.root_rotation, sent)
     names = skeleton.names
     for bone, joint in BONE_JOINT.items():
-        source = joint
-        if mirror and joint.startswith(("left_", "right_")):
-            side, rest = joint.split("_", 1)
-            source = ("right_" if side == "left" else "left_") + rest
+        source = driver(joint, mirror)
         expected = world_axes(mirror) * world_joints[names.index(source)]
         assert np.allclose(unity[bone], expected, atol=1e-6), (bone, unity[bone], expected)
     feet = min(unity[b][1] for b in ("LeftFoot", "RightFoot", "LeftToes", "RightToes"))

@@ -91,9 +91,9 @@ def log_distance_gradient(plane: GroundPlane, rays: np.ndarray, heights: np.ndar
 
 @dataclass(frozen=True)
 class FloorOptions:
-    """Floor estimation settings (see the module doc). Until the floor is found a refit is due
-    every ``refit_every`` frames; after, once the feet added since the last fit are
-    ``refit_share`` of the feet held (so the cost per frame stays flat as evidence grows).
+    """Floor estimation settings (see the module doc). A refit is due, at most every
+    ``refit_every`` frames, once the feet added since the last fit are ``refit_share`` of the
+    feet held (so the cost per frame stays flat as evidence grows).
     found_confidence:
     the confidence from which the floor places people (depth from their feet)."""
 
@@ -106,7 +106,7 @@ class FloorOptions:
     max_points: int = 3000
     min_points: int = 20
     refit_every: int = 2
-    refit_share: float = 0.25
+    refit_share: float = 0.1
     found_confidence: float = 0.5
     tolerance_distance: float = 0.05
 
@@ -232,9 +232,7 @@ class FloorEstimator:
         self._new += len(feet)
         o = self.options
         held = min(self._count, m)
-        due = self._since_fit >= o.refit_every and (
-            not self.found or self._new >= o.refit_share * held
-        )
+        due = self._since_fit >= o.refit_every and self._new >= o.refit_share * held
         if due and self._count >= o.min_points:
             k = min(self._count, m)
             self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o)

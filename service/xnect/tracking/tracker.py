@@ -268,6 +268,56 @@ class _Track:
         return float(max(self.box[3] - self.box[1], 1.0))
 
 
+@dataclass(frozen=True)
+class _Detections:
+    """One frame's detections as Stage III uses them (N kept people, J joints): index (N,)
+    into the frame's FramePoses; j2d (N, J, 2) px (0 where not finite) and conf (N, J) (0
+    there); j3d (N, J, 3) root-relative m (0 where not finite), fin3 (N, J); boxes (N, 4);
+    scores (N,); hists (N, 30, 30) torso appearance; j2d_or_nan / j3d_or_nan: the filters'
+    inputs (NaN where missing: held)."""
+
+    index: np.ndarray
+    j2d: np.ndarray
+    conf: np.ndarray
+    j3d: np.ndarray
+    fin3: np.ndarray
+    boxes: np.ndarray
+    scores: np.ndarray
+    hists: np.ndarray
+    j2d_or_nan: np.ndarray
+    j3d_or_nan: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.index.shape[0])
+
+    @classmethod
+    def of(cls, frame_bgr: np.ndarray, poses: FramePoses, opt: TrackerOptions) -> _Detections:
+        keep = poses.scores >= opt.min_person_score
+        raw2 = poses.joints_2d[keep].astype(np.float64)
+        conf = np.clip(np.nan_to_num(poses.confidence[keep].astype(np.float64)), 0.0, 1.0)
+        fin2 = np.all(np.isfinite(raw2), axis=-1)  # no finite 2D position: no 2D evidence
+        conf = np.where(fin2, conf, 0.0)
+        j2d = np.where(fin2[..., None], raw2, 0.0)
+        raw3 = poses.joints_3d[keep].astype(np.float64)
+        fin3 = np.all(np.isfinite(raw3), axis=-1)
+        j3d = np.where(fin3[..., None], raw3, 0.0)
+        boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
+        tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
+        return cls(
+            index=np.flatnonzero(keep),
+            j2d=j2d,
+            conf=conf,
+            j3d=j3d,
+            fin3=fin3,
+            boxes=boxes,
+            scores=poses.scores[keep].astype(np.float64),
+            hists=appearance_histograms(frame_bgr, tb, opt.appearance_smoothing),
+            j2d_or_nan=np.where(np.isfinite(raw2), raw2, np.nan),
+            j3d_or_nan=np.where(fin3[..., None], raw3, np.nan),
+        )
+
+
 class Tracker:
     """Stage III for one stream. Not thread-safe; one instance per session/video."""
 
@@ -324,50 +374,48 @@ class Tracker:
             raise ValueError(
                 f"timestamp_us: expected > the previous {self._last_us}, got {timestamp_us}"
             )
-        opt = self.options
         t_us = int(timestamp_us)
-        t_s = t_us * 1e-6
         clock = time.perf_counter()
-        keep = poses.scores >= opt.min_person_score
-        j2d = poses.joints_2d[keep].astype(np.float64)
-        conf = np.clip(np.nan_to_num(poses.confidence[keep].astype(np.float64)), 0.0, 1.0)
-        # A joint without a finite 2D position has no 2D evidence.
-        fin2 = np.all(np.isfinite(j2d), axis=-1)
-        conf = np.where(fin2, conf, 0.0)
-        j2d = np.where(fin2[..., None], j2d, 0.0)
-        j3d = poses.joints_3d[keep].astype(np.float64)
-        boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
-        scores = poses.scores[keep].astype(np.float64)
-        n = j2d.shape[0]
-        fin3 = np.all(np.isfinite(j3d), axis=-1)
-        j3d_rel = np.where(fin3[..., None], j3d, 0.0)
-        tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
-        hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
+        det = _Detections.of(frame_bgr, poses, self.options)
+        det_for, unmatched = self._match(det, t_us)
+        seen = self._lifecycle(det_for, unmatched, t_us)
+        self._absorb(seen, det, det_for, t_us)
+        clock = self._lap("stage3_identity", clock)
+        self._fit(seen)
+        clock = self._lap("stage3_fit", clock)
+        self._frames += 1
+        self._last_us = t_us
+        out = self._people([tr for tr in seen if tr.state == ACTIVE and tr.id is not None], t_us)
+        self._lap("stage3_output", clock)
+        return sorted(out, key=lambda p: p.id)
 
-        # Forget identities lost for longer than the retention time.
+    def _match(self, det: _Detections, t_us: int) -> tuple[dict[int, int], np.ndarray]:
+        """Detections to tracks: stage 1, tracks seen within the coasting window by
+        appearance + 2D + 3D pose; stage 2, re-identification of tracks lost for longer,
+        mainly by appearance, within a growing 2D gate. Returns id(track) → detection index
+        and the unmatched detection indices; forgets identities lost beyond retention."""
+        opt = self.options
         self._tracks = [
             tr for tr in self._tracks
             if tr.state != LOST or (t_us - tr.last_us) * 1e-6 <= opt.retention_s
         ]  # fmt: skip
-        # Stage 1: tracks seen within the coasting window, by appearance + 2D + 3D pose.
         recent = [
             tr for tr in self._tracks
             if tr.state != LOST or (t_us - tr.last_us) * 1e-6 <= opt.coast_s
         ]  # fmt: skip
         lost = [tr for tr in self._tracks if tr not in recent]
-
-        det_for: dict[int, int] = {}  # id(track) → detection index
-        unmatched = np.arange(n)
-        if recent and n:
+        det_for: dict[int, int] = {}
+        unmatched = np.arange(det.size)
+        if recent and det.size:
             cost = combined_cost(
-                appearance_distance(hists, np.stack([tr.appearance for tr in recent])),
+                appearance_distance(det.hists, np.stack([tr.appearance for tr in recent])),
                 pose2d_distance(
-                    j2d, conf,
+                    det.j2d, det.conf,
                     np.stack([tr.predicted_2d(t_us) for tr in recent]),
                     np.stack([tr.conf for tr in recent]),
                     np.array([tr.box_height for tr in recent]),
                 ),
-                pose3d_distance(j3d_rel, np.stack([tr.raw_3d for tr in recent])),
+                pose3d_distance(det.j3d, np.stack([tr.raw_3d for tr in recent])),
                 opt.match,
             )  # fmt: skip
             matches, unmatched, _ = assign(cost)
@@ -375,17 +423,17 @@ class Tracker:
                 det_for[id(recent[k])] = int(d)
                 if recent[k].state == LOST:
                     self._revive(recent[k], reinit=False)
-        # Stage 2: re-identification of tracks lost for longer, mainly by appearance.
         if lost and unmatched.size:
             dt = np.array([(t_us - tr.last_us) * 1e-6 for tr in lost])
-            app = appearance_distance(hists[unmatched], np.stack([tr.appearance for tr in lost]))
+            app = appearance_distance(det.hists[unmatched],
+                                      np.stack([tr.appearance for tr in lost]))  # fmt: skip
             d2 = pose2d_distance(
-                j2d[unmatched], conf[unmatched],
+                det.j2d[unmatched], det.conf[unmatched],
                 np.stack([tr.predicted_2d(t_us) for tr in lost]),
                 np.stack([tr.conf for tr in lost]),
                 np.array([tr.box_height for tr in lost]),
             )  # fmt: skip
-            d3 = pose3d_distance(j3d_rel[unmatched], np.stack([tr.raw_3d for tr in lost]))
+            d3 = pose3d_distance(det.j3d[unmatched], np.stack([tr.raw_3d for tr in lost]))
             cost = app + opt.reid_pose_3d * d3 + opt.reid_pose_2d * d2
             gate = opt.reid_gate_2d + opt.reid_gate_growth * dt
             bad = (app > opt.reid_max_appearance) | (d2 > gate[None]) | (cost > opt.reid_max_cost)
@@ -395,12 +443,15 @@ class Tracker:
                 det_for[id(lost[k])] = int(unmatched[d])
                 self._revive(lost[k], reinit=True)
             unmatched = unmatched[um]
+        return det_for, unmatched
 
+    def _lifecycle(self, det_for: dict[int, int], unmatched: np.ndarray, t_us: int) -> list[_Track]:
+        """Unseen tracks become lost (a tentative one only while it could still be
+        confirmed); each unmatched detection starts a track. Returns the tracks seen now."""
+        opt = self.options
         for tr in self._tracks:
             if id(tr) in det_for or tr.state == LOST:
                 continue
-            # Unseen this frame: an active track is lost (kept for re-id); a tentative one
-            # coasts as lost only while it could still be confirmed.
             tr.state = LOST
             if tr.id is None:
                 tr.tentative_lost = True
@@ -412,62 +463,54 @@ class Tracker:
             tr = _Track(opt, t_us)
             self._tracks.append(tr)
             det_for[id(tr)] = int(d)
+        return [tr for tr in self._tracks if id(tr) in det_for]
 
-        seen = [tr for tr in self._tracks if id(tr) in det_for]
+    def _absorb(
+        self, seen: list[_Track], det: _Detections, det_for: dict[int, int], t_us: int
+    ) -> None:
+        """Each seen track takes its detection: 2D velocity, raw inputs, appearance (the mean
+        histogram of its first appearance_frames frames, again after each
+        appearance_refresh_s: one small torso's histogram is noisy), bone lengths over its
+        first bone_frames frames, activation and id; then the 1€ filters of all seen tracks'
+        2D and 3D input in one vectorised step."""
+        opt = self.options
         for tr in seen:
             d = det_for[id(tr)]
             if tr.hits > 0 and t_us > tr.last_us:
-                w_old = tr.conf[:, None] >= 0.3
-                w_new = conf[d][:, None] >= 0.3
-                both = (w_old & w_new)[:, 0]
+                both = (tr.conf >= 0.3) & (det.conf[d] >= 0.3)
                 if both.sum() >= 3:
-                    shift = (j2d[d][both] - tr.raw_2d[both]).mean(axis=0)
+                    shift = (det.j2d[d][both] - tr.raw_2d[both]).mean(axis=0)
                     v = shift / ((t_us - tr.last_us) * 1e-6)
                     tr.velocity = 0.5 * tr.velocity + 0.5 * v
             tr.last_us = t_us
-            tr.detection = int(np.flatnonzero(keep)[d])
+            tr.detection = int(det.index[d])
             tr.hits += 1
             tr.frames += 1
-            tr.raw_2d, tr.conf, tr.raw_3d = j2d[d], conf[d], j3d_rel[d]
-            tr.finite_3d, tr.box, tr.score = fin3[d], boxes[d], float(scores[d])
-            # Appearance: the mean histogram of the first appearance_frames frames after
-            # arrival, and again after each appearance_refresh_s (a small torso has few pixels
-            # per bin, so one frame's histogram is noisy).
+            tr.raw_2d, tr.conf, tr.raw_3d = det.j2d[d], det.conf[d], det.j3d[d]
+            tr.finite_3d, tr.box, tr.score = det.fin3[d], det.boxes[d], float(det.scores[d])
             if (t_us - tr.appearance_us) * 1e-6 >= opt.appearance_refresh_s:
                 tr.appearance_us, tr.appearance_n = t_us, 0
-            if tr.appearance_n < opt.appearance_frames and hists[d].sum() > 0:
+            if tr.appearance_n < opt.appearance_frames and det.hists[d].sum() > 0:
                 k = tr.appearance_n
-                tr.appearance = (tr.appearance * k + hists[d]) / (k + 1) if k else hists[d]
+                tr.appearance = (tr.appearance * k + det.hists[d]) / (k + 1) if k else det.hists[d]
                 tr.appearance_n += 1
             if tr.frames <= opt.bone_frames:
-                bones = np.linalg.norm(j3d_rel[d] - j3d_rel[d][np.maximum(_PARENT_ARR, 0)], axis=1)
-                ok = fin3[d] & fin3[d][np.maximum(_PARENT_ARR, 0)] & (_PARENT_ARR >= 0)
+                par = np.maximum(_PARENT_ARR, 0)
+                bones = np.linalg.norm(det.j3d[d] - det.j3d[d][par], axis=1)
+                ok = det.fin3[d] & det.fin3[d][par] & (_PARENT_ARR >= 0)
                 tr.bone_sum += np.where(ok, bones, 0.0)
                 tr.bone_count += ok
             if tr.state == TENTATIVE and (tr.hits >= opt.min_hits or self._frames == 0):
                 tr.state = ACTIVE
             if tr.state == ACTIVE and tr.id is None:
                 tr.id = self._new_id()
-
-        # 1€ filtering of each seen track's 2D and 3D input, one vectorised step for all.
         if seen:
             rows = np.array([det_for[id(tr)] for tr in seen])
-            in_2d = filter_many(
-                [tr.f2d for tr in seen], np.where(np.isfinite(j2d[rows]), j2d[rows], np.nan), t_s
-            )
-            in_3d = filter_many(
-                [tr.f3d for tr in seen], np.where(fin3[rows][..., None], j3d_rel[rows], np.nan), t_s
-            )
+            t_s = t_us * 1e-6
+            in_2d = filter_many([tr.f2d for tr in seen], det.j2d_or_nan[rows], t_s)
+            in_3d = filter_many([tr.f3d for tr in seen], det.j3d_or_nan[rows], t_s)
             for k, tr in enumerate(seen):
                 tr.in_2d, tr.in_3d = in_2d[k], in_3d[k]
-        clock = self._lap("stage3_identity", clock)
-        self._fit(seen)
-        clock = self._lap("stage3_fit", clock)
-        self._frames += 1
-        self._last_us = t_us
-        out = self._people([tr for tr in seen if tr.state == ACTIVE and tr.id is not None], t_us)
-        self._lap("stage3_output", clock)
-        return sorted(out, key=lambda p: p.id)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
