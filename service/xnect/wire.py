@@ -99,6 +99,39 @@ class FrameResult(BaseModel):
     )
 
 
+class SkeletonJoint(BaseModel):
+    name: str
+    parent: str | None = Field(..., description="parent joint's name; None for the root")
+    rest_offset: list[float] = Field(..., description="(3,) metres from the parent, camera frame")
+    unity_bone: str | None = Field(default=None, description="Unity HumanBodyBones name")
+
+
+class SkeletonDof(BaseModel):
+    index: int
+    name: str
+    joint: str
+    type: Literal["translation", "rotation"]
+    axis: Literal["x", "y", "z"]
+    units: Literal["metres", "radians"]
+    lower: float | None = Field(..., description="limit; None: unlimited")
+    upper: float | None = Field(..., description="limit; None: unlimited")
+
+
+class SkeletonInfo(BaseModel):
+    """`GET /v1/skeleton` (and `xnect skeleton`): joints in result order, the DOF layout of
+    θ (`dofs` in results) with limits, and the rotation convention."""
+
+    joints: list[SkeletonJoint]
+    units: str
+    axes: str
+    root: str
+    dofs: list[SkeletonDof]
+    num_dofs: int
+    rotation_order: str
+    rotation_convention: str
+    root_dofs: str
+
+
 def rounded(a: np.ndarray | Any, nd: int) -> list[Any]:
     """An array as nested lists of Python floats rounded to ``nd`` decimals (one C call)."""
     out: list[Any] = np.round(np.asarray(a, np.float64), nd).tolist()

@@ -28,6 +28,10 @@ def test_skeleton(http: httpx.Client) -> None:
     doc = http.get("/v1/skeleton").json()
     names = [j["name"] for j in doc["joints"]]
     assert len(names) == 28 and names[0] == "pelvis" and "left_wrist" in names
+    assert doc["num_dofs"] == len(doc["dofs"]) == 46 and doc["rotation_order"]
+    assert doc["dofs"][0] == {"index": 0, "name": "root_tx", "joint": "pelvis",
+                              "type": "translation", "axis": "x", "units": "metres",
+                              "lower": None, "upper": None}  # fmt: skip
 
 
 def test_openapi_lists_every_route_with_its_models(http: httpx.Client) -> None:
@@ -53,6 +57,8 @@ def test_openapi_lists_every_route_with_its_models(http: httpx.Client) -> None:
     assert ref(paths["/v1/clips/{clip_id}"]["get"]["responses"]["200"]["content"]) == "ClipPublic"
     ws = paths["/v1/sessions/{session_id}/stream"]["get"]
     assert ref(ws["requestBody"]["content"]) == "FrameIn"
+    assert ref(paths["/v1/skeleton"]["get"]["responses"]["200"]["content"]) == "SkeletonInfo"
+    assert {"SkeletonJoint", "SkeletonDof", "FloorResult"} <= set(schemas)
     for name in ("FrameIn", "FrameResult", "StreamError", "PersonResult", "SessionPublic"):
         assert name in schemas
     # Every operation answers with a documented model or a documented non-JSON body.

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Request, Response, status
 
 from xnect.api.deps import ApiKey, ServicesDep, api_key_problem
-from xnect.wire import Health, Readiness, WorkerStatus
+from xnect.wire import Health, Readiness, SkeletonInfo, WorkerStatus
 
 router = APIRouter(tags=["ops"])
 
@@ -63,7 +63,7 @@ def skeleton_document() -> dict[str, Any]:
     return doc
 
 
-@router.get("/v1/skeleton", response_model=dict[str, Any], dependencies=[ApiKey])
-def skeleton() -> dict[str, Any]:
+@router.get("/v1/skeleton", response_model=SkeletonInfo, dependencies=[ApiKey])
+def skeleton() -> SkeletonInfo:
     """Joint names, parents, rest offsets (metres), DOF layout and limits."""
-    return skeleton_document()
+    return SkeletonInfo.model_validate(skeleton_document())
