@@ -100,6 +100,11 @@ class Settings(BaseSettings):
     proposal_sweep_frames: int = Field(
         15, ge=0, description="frames over which a tracked stream sweeps the native-scale tiles"
     )
+    proposal_sweep_max_frames: int = Field(
+        120, ge=0,
+        description="longest sweep period: sweeps that find nobody new double the period up "
+        "to this (0: no backing off)",
+    )  # fmt: skip
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
     )

@@ -68,7 +68,7 @@ def test_covered_tiles() -> None:
 def test_schedule_rule() -> None:
     """First frame: every pass; then whole frame every 3 frames (every frame while nobody is
     followed, and after someone was lost); tiles as a sweep; per-frame use: everything."""
-    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=5))
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=5, sweep_max_frames=0))
     one = np.array([[10.0, 10.0, 50.0, 0.0]])
 
     def poses(n: int) -> Any:
@@ -104,6 +104,37 @@ def test_schedule_rule() -> None:
     followed.update(poses(1))
     prior, plan = followed.next()
     assert prior is not None and plan == FULL
+
+
+def test_the_sweep_backs_off_where_it_finds_nobody_new() -> None:
+    """One person followed and nobody new: after each sweep's worth of steps (5) the steps
+    run half as often, down to one sweep per 20 frames; a newcomer brings them back to every
+    frame; the steps keep their order, so every tile is still visited."""
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=5, sweep_max_frames=20))
+    one = np.array([[10.0, 10.0, 50.0, 0.0]])
+    two = np.array([[10.0, 10.0, 50.0, 0.0], [300.0, 200.0, 40.0, 0.0]])
+
+    def poses(regions: np.ndarray) -> Any:
+        n = len(regions)
+        return type("P", (), {"regions": regions, "__len__": lambda self: n})()
+
+    stream.next()
+    stream.update(poses(one))
+    swept, tiles = [], []
+    for _ in range(40):
+        plan = stream.next()[1]
+        swept.append(plan.sweep_frames > 0)
+        tiles += list(plan.tiles(7))
+        stream.update(poses(one))
+    frames = [i for i, s in enumerate(swept) if s]
+    gaps = np.diff(frames)
+    assert gaps[:3].tolist() == [1, 1, 1] and set(gaps[5:9]) == {2} and set(gaps[-3:]) == {4}
+    assert stream.sweep_period == 20
+    assert tiles == [(1 + k) % 7 for k in range(len(tiles))]  # in turn: no tile skipped
+    stream.next()
+    stream.update(poses(two))  # someone new: sweep on every frame again
+    assert stream.sweep_period == 5
+    assert all(stream.next()[1].sweep_frames > 0 for _ in range(3))
 
 
 def _recall(estimator: Any, folder: Path) -> tuple[int, int, int]:

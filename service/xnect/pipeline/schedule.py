@@ -70,9 +70,15 @@ class ScheduleOptions:
       ``whole_every`` frames (3: a person who walks in is found within 3 frames); the full
       whole-frame pass runs on every frame while nobody is followed and on the frame after
       someone was lost;
-    - the native-scale tiles (small people) run as a sweep, at most one tile per frame: frame
-      i runs tile t ≡ i (mod P), P = max(``sweep_frames``, number of tiles), so every part
-      of the frame is looked at natively once every P frames (0: no sweep).
+    - the native-scale tiles (small people) run as a sweep, at most one tile per frame: sweep
+      step s runs tile t ≡ s (mod P), P = max(``sweep_frames``, number of tiles), so every
+      part of the frame is looked at natively once every P steps (``sweep_frames`` = 0: no
+      sweep). A step runs on every frame at first, and backs off where sweeping does not
+      pay: ``sweep_frames`` steps in which nobody new appeared halve how often steps run
+      (the sweep period doubles), down to one sweep per ``sweep_max_frames`` frames; anyone
+      new (found by a tile or a glance) brings it back to every frame. A busy street keeps
+      sweeping; one person at a desk stops paying for it (a small newcomer is then found
+      within ``sweep_max_frames`` frames, a large one by the glance).
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed.
@@ -81,17 +87,22 @@ class ScheduleOptions:
     whole_every: int = 3
     sweep_frames: int = 15
     every_frame: bool = False
+    sweep_max_frames: int = 120
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
-        """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``)."""
-        return cls(settings.proposal_whole_every, settings.proposal_sweep_frames)
+        """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``,
+        ``_SWEEP_MAX_FRAMES``)."""
+        return cls(settings.proposal_whole_every, settings.proposal_sweep_frames,
+                   sweep_max_frames=settings.proposal_sweep_max_frames)  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
             raise ValueError(f"whole_every: expected ≥ 1, got {self.whole_every}")
         if self.sweep_frames < 0:
             raise ValueError(f"sweep_frames: expected ≥ 0, got {self.sweep_frames}")
+        if self.sweep_max_frames < 0:
+            raise ValueError(f"sweep_max_frames: expected ≥ 0, got {self.sweep_max_frames}")
 
 
 class PersonStream:
@@ -113,6 +124,9 @@ class PersonStream:
         self.lost = False
         self.lost_at: tuple[tuple[float, float, float], ...] = ()
         self.regions: np.ndarray | None = None
+        self.backoff = 1  # the sweep runs on every backoff-th frame
+        self._sweep_step = 1  # sweep steps so far, the first frame's full pass counted as one
+        self._found_in_sweep = False
 
     def next(self) -> tuple[np.ndarray | None, ProposalPlan]:
         """This frame's prior regions ((Q, 4) or None) and proposal plan."""
@@ -122,17 +136,33 @@ class PersonStream:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
         whole = search or i % o.whole_every == 0
+        sweep = o.sweep_frames > 0 and i % self.backoff == 0
         plan = ProposalPlan(
-            whole=whole, glance=whole and not search, sweep=i, sweep_frames=o.sweep_frames,
-            focus=self.lost_at,
+            whole=whole, glance=whole and not search, sweep=self._sweep_step,
+            sweep_frames=o.sweep_frames if sweep else 0, focus=self.lost_at,
         )  # fmt: skip
+        if sweep:
+            self._sweep_step += 1
+            if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
+                if not self._found_in_sweep and self.sweep_period * 2 <= o.sweep_max_frames:
+                    self.backoff *= 2  # nobody new: sweep half as often
+                self._found_in_sweep = False
         return self.regions, plan
+
+    @property
+    def sweep_period(self) -> int:
+        """Frames over which the sweep now runs ``sweep_frames`` steps (0: no sweep)."""
+        return self.options.sweep_frames * self.backoff
 
     def update(self, poses: FramePoses) -> None:
         """Record this frame's people: their next-frame regions, and which of the people
         followed into the frame are gone (someone lost: look again, there, next frame)."""
         prior = self.regions
         self.regions = poses.regions if self.follow else None
+        if self.frame > 1 and len(lost_regions(poses.regions, prior)) > 0:
+            # someone new (not where anyone was): sweeping pays here
+            self._found_in_sweep = True
+            self.backoff = 1
         gone = lost_regions(prior, poses.regions)
         self.lost = len(gone) > 0 or (prior is not None and len(poses) < len(prior))
         self.lost_at = tuple((float(r[0]), float(r[1]), float(r[2])) for r in gone)

@@ -125,6 +125,19 @@ def _up(pitch: np.ndarray | float, roll: np.ndarray | float) -> np.ndarray:
     return np.array([cp * sr, -cp * cr, -sp])
 
 
+def _extents(points: np.ndarray) -> np.ndarray:
+    """(3,) root-mean-square extents of points (N, 3) along their principal axes, largest
+    first."""
+    c = points - points.mean(axis=0)
+    return np.sqrt(np.clip(np.linalg.eigvalsh(c.T @ c / len(points))[::-1], 0.0, None))
+
+
+def _covers_an_area(points: np.ndarray, side: float = 0.5) -> bool:
+    """Whether feet (N, 3) span an area (second principal extent ≥ side metres): feet on a
+    line (one person walking straight, or standing) cannot tilt a plane, so no fit is run."""
+    return bool(_extents(points)[1] >= side)
+
+
 def _principal_plane(points: np.ndarray, offsets: np.ndarray) -> GroundPlane | None:
     """The least-squares plane through the feet when they cover an area (second principal
     extent ≥ 0.5 m and a flat third), else None."""
@@ -146,15 +159,20 @@ def _principal_plane(points: np.ndarray, offsets: np.ndarray) -> GroundPlane | N
 
 
 def fit_floor(
-    points: np.ndarray, offsets: np.ndarray, people: np.ndarray, options: FloorOptions
+    points: np.ndarray,
+    offsets: np.ndarray,
+    people: np.ndarray,
+    options: FloorOptions,
+    start: GroundPlane | None = None,
 ) -> Floor:
     """Feet (N, 3) camera frame, metres, their planted heights (N,) metres and the person
-    each belongs to (N,) int → Floor."""
+    each belongs to (N,) int → Floor. start: where the fit begins (the previous estimate);
+    default: a principal-axes plane through the feet, else the stated default."""
     n = len(points)
     if n < options.min_points:
         return default_floor(options)
     d = options.default
-    start = _principal_plane(points, offsets) or d
+    start = start or _principal_plane(points, offsets) or d
     # Residuals (module doc): log fitted distance − log distance to the plane along the ray −
     # the person's log size error, in units of depth_sigma (the frame-to-frame noise).
     dist = np.linalg.norm(points, axis=1)
@@ -176,7 +194,7 @@ def fit_floor(
 
     x0 = np.array([start.pitch, start.roll, start.camera_height])
     lim = math.pi / 2 - 1e-3
-    res = least_squares(residuals, x0, loss="soft_l1", f_scale=2.0,
+    res = least_squares(residuals, x0, loss="soft_l1", f_scale=2.0, ftol=1e-5, xtol=1e-5,
                         bounds=([-lim, -lim, 0.05], [lim, lim, 50.0]))  # fmt: skip
     r = res.fun[:n]
     spread = max(1.0, 1.4826 * float(np.median(np.abs(r))))
@@ -233,9 +251,10 @@ class FloorEstimator:
         o = self.options
         held = min(self._count, m)
         due = self._since_fit >= o.refit_every and self._new >= o.refit_share * held
-        if due and self._count >= o.min_points:
-            k = min(self._count, m)
-            self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o)
+        if due and self._count >= o.min_points and _covers_an_area(self._points[:held]):
+            k = held
+            last = self.floor.plane if self.floor.source == "estimated" else None
+            self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o, last)
             self._since_fit = self._new = 0
             if self.found_at is None and self.found:
                 self.found_at = self._frames - 1
