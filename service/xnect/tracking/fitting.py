@@ -32,7 +32,6 @@ from xnect.tracking.kinematics import (
     DOF_LAYOUT,
     JOINT_DOFS,
     NUM_DOFS,
-    clip_to_limits,
     euler_angles,
     forward_kinematics,
     matrix_to_euler,
@@ -173,9 +172,7 @@ class FitResult:
 
 _ROOT_T = DOF_LAYOUT.kind == 0
 _ROOT_DOFS = np.arange(NUM_DOFS) < 6
-_LIMITED = DOF_LAYOUT.limited
 _TZ = DOF_LAYOUT.index("root_tz")
-_DIAG = np.arange(NUM_DOFS)
 
 
 @dataclass(frozen=True)
@@ -200,33 +197,26 @@ def _evaluate(
     # descendant) pairs; the root translation moves them directly (∂u/∂t = fx/z (1, 0, −x/z)).
     e3d, e2d, h, g = kernels.data_terms(
         theta, euler_angles(theta), prob.offsets, _PARENTS, prob.scale, prob.target_3d, s3,
-        prob.target_2d, s2, np.array([camera.fx, camera.fy, camera.cx, camera.cy]), JOINT_DOFS,
-        DOF_JOINT, DOF_AXIS, normal,
+        prob.target_2d, s2, _camera(camera), JOINT_DOFS, DOF_JOINT, DOF_AXIS, normal,
     )  # fmt: skip
-    over = (theta - clip_to_limits(theta)) * _LIMITED
-    vel = np.where(
-        prob.has_prev2[:, None],
-        theta - 2 * prob.theta_prev + prob.theta_prev2,
-        np.where(prob.has_prev[:, None], theta - prob.theta_prev, 0.0),
-    )
-    dz = np.where(prob.has_prev, theta[:, _TZ] - prob.theta_prev[:, _TZ], 0.0)
-    terms = {
-        "e3d": e3d,
-        "e2d": e2d,
-        "elim": w.wlim * np.einsum("pd,pd->p", over, over),
-        "etemp": w.wtemp * np.einsum("pd,pd->p", vel, vel),
-        "edepth": w.wdepth * dz * dz,
-    }
-    total = terms["e3d"] + terms["e2d"] + terms["elim"] + terms["etemp"] + terms["edepth"]
+    # Elim, Etemp, Edepth (diagonal Gauss-Newton terms) in the same compiled pass.
+    reg = kernels.regular_terms(
+        theta, DOF_LAYOUT.lower, DOF_LAYOUT.upper, prob.theta_prev, prob.theta_prev2,
+        prob.has_prev, prob.has_prev2, _TZ, _reg_weights(w), normal, h, g,
+    )  # fmt: skip
+    terms = {"e3d": e3d, "e2d": e2d, "elim": reg[:, 0], "etemp": reg[:, 1], "edepth": reg[:, 2]}
+    total = e3d + e2d + reg.sum(axis=1)
     if not normal:
         return _Eval(terms, total, None, None)
-    has_t = prob.has_prev | prob.has_prev2
-    diag = w.wlim * (over != 0) + (w.wtemp * has_t)[:, None]
-    diag[:, _TZ] += w.wdepth * prob.has_prev
-    h[:, _DIAG, _DIAG] += diag
-    g += w.wlim * over + w.wtemp * vel
-    g[:, _TZ] += w.wdepth * dz
     return _Eval(terms, total, h, g)
+
+
+def _reg_weights(w: FitWeights) -> np.ndarray:
+    return np.array([w.wlim, w.wtemp, w.wdepth])
+
+
+def _camera(camera: Camera) -> np.ndarray:
+    return np.array([camera.fx, camera.fy, camera.cx, camera.cy])
 
 
 def fit(
@@ -255,58 +245,58 @@ def fit(
     if theta0.shape != (p, NUM_DOFS) or prob.size != p:
         raise ValueError(f"fit: expected theta0 ({prob.size}, {NUM_DOFS}), got {theta0.shape}")
     fmask = np.ones(NUM_DOFS, bool) if free is None else np.asarray(free, bool)
-    fixed = ~fmask
-    any_fixed = bool(fixed.any())
+    n3 = np.maximum(prob.weight_3d.sum(axis=1), 1e-9)
+    if method == "lm":
+        # Each person's whole LM loop in one compiled call (kernels.lm_fit).
+        theta, t, grads, iters = kernels.lm_fit(
+            theta0.astype(np.float64), prob.offsets, _PARENTS, prob.scale, prob.target_3d,
+            np.sqrt(weights.w3d * prob.weight_3d), prob.target_2d,
+            np.sqrt(weights.w2d * prob.weight_2d), _camera(camera), JOINT_DOFS, DOF_JOINT,
+            DOF_AXIS, DOF_LAYOUT.kind == 1, DOF_LAYOUT.lower, DOF_LAYOUT.upper, prob.theta_prev,
+            prob.theta_prev2, prob.has_prev, prob.has_prev2, _TZ, _reg_weights(weights),
+            fmask, max_iter, tol, lam0, damping_floor,
+        )  # fmt: skip
+        terms = {k: t[:, i] for i, k in enumerate(("e3d", "e2d", "elim", "etemp", "edepth"))}
+        return FitResult(
+            theta=theta,
+            energy=t.sum(axis=1),
+            terms=terms,
+            grad_norm=2.0 * np.linalg.norm(grads, axis=1),
+            iterations=int(iters.max()) if p else 0,
+            rms_3d=np.sqrt(terms["e3d"] / max(weights.w3d, 1e-30) / n3),
+        )
+    # Gradient descent (the comparison of test_fitting): steps along the closed-form
+    # gradient, growing ×1.5 while they lower the energy, shrinking ×0.3 when they do not.
     theta = theta0.astype(np.float64, copy=True)
     ev = _evaluate(theta, prob, camera, weights, normal=True)
     assert ev.h is not None and ev.g is not None
-    terms, total, h, g = ev.terms, ev.total, ev.h, ev.g
-    lam = np.full(p, lam0)
+    terms, total, g = ev.terms, ev.total, ev.g
     step = np.full(p, 0.05)
     active = np.ones(p, bool)
-    it = 0
+    iterations = 0
     for it in range(1, max_iter + 1):
-        if method == "lm":
-            # Marquardt scaling with a floor: redundant directions (e.g. the twists of spine,
-            # chest and neck about one axis) have near-zero curvature and would get huge steps.
-            delta = kernels.damped_steps(h, g, lam, damping_floor, fmask, active)
-        else:
-            gf = np.where(fixed, 0.0, g) if any_fixed else g
-            delta = -step[:, None] * gf / (np.linalg.norm(gf, axis=1, keepdims=True) + 1e-30)
+        iterations = it
+        gf = np.where(fmask, g, 0.0)
+        delta = -step[:, None] * gf / (np.linalg.norm(gf, axis=1, keepdims=True) + 1e-30)
         delta[~active] = 0.0
-        # The last iteration needs only the energy (its normal equations would go unused;
-        # grad_norm is then the one before the last step).
-        last = it == max_iter
-        ec = _evaluate(theta + delta, prob, camera, weights, normal=not last)
+        ec = _evaluate(theta + delta, prob, camera, weights, normal=True)
+        assert ec.g is not None
         accept = (ec.total < total) & active
         rel_dec = np.where(accept, (total - ec.total) / np.maximum(total, 1e-30), 0.0)
-        if accept.all():
-            theta = theta + delta
-            terms, total = ec.terms, ec.total
-        elif accept.any():
-            theta = np.where(accept[:, None], theta + delta, theta)
-            terms = {k: np.where(accept, ec.terms[k], v) for k, v in terms.items()}
-            total = np.where(accept, ec.total, total)
-        if not last and accept.any():
-            assert ec.h is not None and ec.g is not None
-            h = np.where(accept[:, None, None], ec.h, h)
-            g = np.where(accept[:, None], ec.g, g)
-        if method == "lm":
-            lam = np.where(accept, np.maximum(lam * 0.3, 1e-7), lam * 10.0)
-            done = (accept & (rel_dec < tol)) | (lam > 1e6)
-        else:
-            step = np.where(accept, step * 1.5, step * 0.3)
-            done = (accept & (rel_dec < tol)) | (step < 1e-8)
-        active &= ~done
+        theta = np.where(accept[:, None], theta + delta, theta)
+        terms = {k: np.where(accept, ec.terms[k], v) for k, v in terms.items()}
+        total = np.where(accept, ec.total, total)
+        g = np.where(accept[:, None], ec.g, g)
+        step = np.where(accept, step * 1.5, step * 0.3)
+        active &= ~((accept & (rel_dec < tol)) | (step < 1e-8))
         if not active.any():
             break
-    n3 = np.maximum(prob.weight_3d.sum(axis=1), 1e-9)
     return FitResult(
         theta=theta,
         energy=total,
         terms=terms,
         grad_norm=2.0 * np.linalg.norm(g, axis=1),
-        iterations=it,
+        iterations=iterations,
         rms_3d=np.sqrt(terms["e3d"] / max(weights.w3d, 1e-30) / n3),
     )
 

@@ -80,6 +80,92 @@ def forward_kinematics(
 
 
 @nb.njit(cache=True)
+def _data_one(
+    theta: np.ndarray,
+    angles: np.ndarray,
+    offsets: np.ndarray,
+    parents: np.ndarray,
+    h: float,
+    target_3d: np.ndarray,
+    s3: np.ndarray,
+    target_2d: np.ndarray,
+    s2: np.ndarray,
+    camera: np.ndarray,
+    joint_dofs: np.ndarray,
+    dof_joint: np.ndarray,
+    dof_axis: np.ndarray,
+    normal: bool,
+    hi: np.ndarray,
+    gi: np.ndarray,
+) -> tuple[float, float]:
+    """One person's E3D and E2D (``data_terms``); if ``normal``, adds JᵀJ into hi (D, D)
+    and Jᵀr into gi (D,) (zeroed by the caller)."""
+    nj = angles.shape[0]
+    m = joint_dofs.shape[1] + 3
+    fx, fy, cx, cy = camera[0], camera[1], camera[2], camera[3]
+    local = np.empty((nj, 3, 3))
+    world = np.empty((nj, 3, 3))
+    rel = np.empty((nj, 3))
+    axes = np.empty((nj, 3, 3))
+    r = np.empty(5)
+    dofs = np.empty(m, np.int64)
+    vals = np.zeros((m, 5))
+    _fk_one(angles, offsets, parents, local, world, rel, axes)
+    e3d = 0.0
+    e2d = 0.0
+    for j in range(nj):
+        for a in range(3):
+            r[a] = (rel[j, a] - target_3d[j, a]) * s3[j]
+        px = theta[0] + h * rel[j, 0]
+        py = theta[1] + h * rel[j, 1]
+        z = max(theta[2] + h * rel[j, 2], 1e-3)
+        xz, yz = px / z, py / z
+        r[3] = (fx * xz + cx - target_2d[j, 0]) * s2[j]
+        r[4] = (fy * yz + cy - target_2d[j, 1]) * s2[j]
+        e3d += r[0] ** 2 + r[1] ** 2 + r[2] ** 2
+        e2d += r[3] ** 2 + r[4] ** 2
+        if not normal:
+            continue
+        fu, fv = fx / z * s2[j], fy / z * s2[j]
+        # The root translation moves the placed joint directly: ∂u/∂t = fx/z (1, 0, −x/z).
+        n = 3
+        for a in range(3):
+            dofs[a] = a
+            for c in range(5):
+                vals[a, c] = 0.0
+        vals[0, 3], vals[2, 3] = fu, -fu * xz
+        vals[1, 4], vals[2, 4] = fv, -fv * yz
+        for u in range(joint_dofs.shape[1]):
+            d = joint_dofs[j, u]
+            if d < 0:
+                break
+            k, a = dof_joint[d], dof_axis[d]
+            w0, w1, w2 = axes[k, a, 0], axes[k, a, 1], axes[k, a, 2]
+            d0, d1, d2 = rel[j, 0] - rel[k, 0], rel[j, 1] - rel[k, 1], rel[j, 2] - rel[k, 2]
+            j0, j1, j2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
+            dofs[n] = d
+            vals[n, 0] = j0 * s3[j]
+            vals[n, 1] = j1 * s3[j]
+            vals[n, 2] = j2 * s3[j]
+            vals[n, 3] = fu * h * (j0 - xz * j2)
+            vals[n, 4] = fv * h * (j1 - yz * j2)
+            n += 1
+        for u in range(n):
+            du = dofs[u]
+            gi[du] += vals[u, 0] * r[0] + vals[u, 1] * r[1] + vals[u, 2] * r[2] \
+                + vals[u, 3] * r[3] + vals[u, 4] * r[4]  # fmt: skip
+            for v in range(u, n):
+                dv = dofs[v]
+                x = vals[u, 0] * vals[v, 0] + vals[u, 1] * vals[v, 1] \
+                    + vals[u, 2] * vals[v, 2] + vals[u, 3] * vals[v, 3] \
+                    + vals[u, 4] * vals[v, 4]  # fmt: skip
+                hi[du, dv] += x
+                if dv != du:
+                    hi[dv, du] += x
+    return e3d, e2d
+
+
+@nb.njit(cache=True)
 def data_terms(
     theta: np.ndarray,
     angles: np.ndarray,
@@ -106,74 +192,189 @@ def data_terms(
     joint: the 3D x, y, z of the unscaled root-relative skeleton and the image u, v of the
     placed one (t + h·rel); JᵀJ is summed joint by joint over the DOFs that move the joint
     (the Jacobian is sparse: a joint depends on its ancestors' angles and the translation)."""
-    p, nj, nd = theta.shape[0], angles.shape[1], theta.shape[1]
-    m = joint_dofs.shape[1] + 3
-    fx, fy, cx, cy = camera[0], camera[1], camera[2], camera[3]
+    p, nd = theta.shape
     e3d = np.zeros(p)
     e2d = np.zeros(p)
     hh = np.zeros((p, nd, nd))
     gg = np.zeros((p, nd))
-    local = np.empty((nj, 3, 3))
-    world = np.empty((nj, 3, 3))
-    rel = np.empty((nj, 3))
-    axes = np.empty((nj, 3, 3))
-    r = np.empty(5)
-    dofs = np.empty(m, np.int64)
-    vals = np.zeros((m, 5))
     for i in range(p):
-        _fk_one(angles[i], offsets[i], parents, local, world, rel, axes)
-        h = scale[i]
-        hi, gi = hh[i], gg[i]
-        for j in range(nj):
-            for a in range(3):
-                r[a] = (rel[j, a] - target_3d[i, j, a]) * s3[i, j]
-            px = theta[i, 0] + h * rel[j, 0]
-            py = theta[i, 1] + h * rel[j, 1]
-            z = max(theta[i, 2] + h * rel[j, 2], 1e-3)
-            xz, yz = px / z, py / z
-            r[3] = (fx * xz + cx - target_2d[i, j, 0]) * s2[i, j]
-            r[4] = (fy * yz + cy - target_2d[i, j, 1]) * s2[i, j]
-            e3d[i] += r[0] ** 2 + r[1] ** 2 + r[2] ** 2
-            e2d[i] += r[3] ** 2 + r[4] ** 2
-            if not normal:
-                continue
-            fu, fv = fx / z * s2[i, j], fy / z * s2[i, j]
-            # The root translation moves the placed joint directly: ∂u/∂t = fx/z (1, 0, −x/z).
-            n = 3
-            for a in range(3):
-                dofs[a] = a
-                for c in range(5):
-                    vals[a, c] = 0.0
-            vals[0, 3], vals[2, 3] = fu, -fu * xz
-            vals[1, 4], vals[2, 4] = fv, -fv * yz
-            for u in range(joint_dofs.shape[1]):
-                d = joint_dofs[j, u]
-                if d < 0:
-                    break
-                k, a = dof_joint[d], dof_axis[d]
-                w0, w1, w2 = axes[k, a, 0], axes[k, a, 1], axes[k, a, 2]
-                d0, d1, d2 = rel[j, 0] - rel[k, 0], rel[j, 1] - rel[k, 1], rel[j, 2] - rel[k, 2]
-                j0, j1, j2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
-                dofs[n] = d
-                vals[n, 0] = j0 * s3[i, j]
-                vals[n, 1] = j1 * s3[i, j]
-                vals[n, 2] = j2 * s3[i, j]
-                vals[n, 3] = fu * h * (j0 - xz * j2)
-                vals[n, 4] = fv * h * (j1 - yz * j2)
-                n += 1
-            for u in range(n):
-                du = dofs[u]
-                gi[du] += vals[u, 0] * r[0] + vals[u, 1] * r[1] + vals[u, 2] * r[2] \
-                    + vals[u, 3] * r[3] + vals[u, 4] * r[4]  # fmt: skip
-                for v in range(u, n):
-                    dv = dofs[v]
-                    x = vals[u, 0] * vals[v, 0] + vals[u, 1] * vals[v, 1] \
-                        + vals[u, 2] * vals[v, 2] + vals[u, 3] * vals[v, 3] \
-                        + vals[u, 4] * vals[v, 4]  # fmt: skip
-                    hi[du, dv] += x
-                    if dv != du:
-                        hi[dv, du] += x
+        e3d[i], e2d[i] = _data_one(
+            theta[i], angles[i], offsets[i], parents, scale[i], target_3d[i], s3[i],
+            target_2d[i], s2[i], camera, joint_dofs, dof_joint, dof_axis, normal, hh[i], gg[i],
+        )  # fmt: skip
     return e3d, e2d, hh, gg
+
+
+@nb.njit(cache=True)
+def _regular_one(
+    theta: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    prev: np.ndarray,
+    prev2: np.ndarray,
+    has_prev: bool,
+    has_prev2: bool,
+    tz: int,
+    weights: np.ndarray,
+    normal: bool,
+    hi: np.ndarray,
+    gi: np.ndarray,
+) -> tuple[float, float, float]:
+    """One person's Elim, Etemp, Edepth (weighted; weights = wlim, wtemp, wdepth) and, if
+    ``normal``, their (diagonal) Gauss-Newton terms added into hi and gi."""
+    wlim, wtemp, wdepth = weights[0], weights[1], weights[2]
+    nd = theta.shape[0]
+    elim = etemp = 0.0
+    for d in range(nd):
+        over = theta[d] - min(max(theta[d], lower[d]), upper[d])
+        if has_prev2:
+            vel = theta[d] - 2.0 * prev[d] + prev2[d]
+        elif has_prev:
+            vel = theta[d] - prev[d]
+        else:
+            vel = 0.0
+        elim += over * over
+        etemp += vel * vel
+        if normal:
+            hi[d, d] += wlim * (over != 0.0) + wtemp * (has_prev or has_prev2)
+            gi[d] += wlim * over + wtemp * vel
+    dz = theta[tz] - prev[tz] if has_prev else 0.0
+    if normal:
+        hi[tz, tz] += wdepth * has_prev
+        gi[tz] += wdepth * dz
+    return wlim * elim, wtemp * etemp, wdepth * dz * dz
+
+
+@nb.njit(cache=True)
+def regular_terms(
+    theta: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    prev: np.ndarray,
+    prev2: np.ndarray,
+    has_prev: np.ndarray,
+    has_prev2: np.ndarray,
+    tz: int,
+    weights: np.ndarray,
+    normal: bool,
+    hh: np.ndarray,
+    gg: np.ndarray,
+) -> np.ndarray:
+    """Elim, Etemp, Edepth of P people (P, 3) (the limits lower/upper (D,), ±inf where
+    unlimited; the previous poses prev, prev2 (P, D)); if ``normal``, their Gauss-Newton
+    terms are added into hh (P, D, D) and gg (P, D)."""
+    p = theta.shape[0]
+    out = np.zeros((p, 3))
+    for i in range(p):
+        out[i, 0], out[i, 1], out[i, 2] = _regular_one(
+            theta[i], lower, upper, prev[i], prev2[i], has_prev[i], has_prev2[i], tz, weights,
+            normal, hh[i], gg[i],
+        )  # fmt: skip
+    return out
+
+
+@nb.njit(cache=True)
+def _angles_one(theta: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray,
+                rotation: np.ndarray, nj: int) -> np.ndarray:  # fmt: skip
+    out = np.zeros((nj, 3))
+    for d in range(theta.shape[0]):
+        if rotation[d]:
+            out[dof_joint[d], dof_axis[d]] = theta[d]
+    return out
+
+
+@nb.njit(cache=True)
+def lm_fit(
+    theta0: np.ndarray,
+    offsets: np.ndarray,
+    parents: np.ndarray,
+    scale: np.ndarray,
+    target_3d: np.ndarray,
+    s3: np.ndarray,
+    target_2d: np.ndarray,
+    s2: np.ndarray,
+    camera: np.ndarray,
+    joint_dofs: np.ndarray,
+    dof_joint: np.ndarray,
+    dof_axis: np.ndarray,
+    rotation: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    prev: np.ndarray,
+    prev2: np.ndarray,
+    has_prev: np.ndarray,
+    has_prev2: np.ndarray,
+    tz: int,
+    weights: np.ndarray,
+    free: np.ndarray,
+    max_iter: int,
+    tol: float,
+    lam0: float,
+    damping_floor: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg–Marquardt for P people, each on its own (``fitting.fit``'s "lm" method):
+    damped Gauss-Newton steps over the ``free`` DOFs, a step kept when it lowers the energy
+    (λ × 0.3, else λ × 10), a person done when its relative decrease falls below ``tol`` or
+    λ > 1e6; the last iteration forms no normal equations. Returns θ (P, D), the weighted
+    terms (P, 5) e3d, e2d, elim, etemp, edepth, the last normal equations' half-gradient
+    (P, D), and the iterations each person ran (P,)."""
+    p, nd = theta0.shape
+    nj = offsets.shape[1]
+    theta = theta0.copy()
+    terms = np.zeros((p, 5))
+    grads = np.zeros((p, nd))
+    iters = np.zeros(p, np.int64)
+    h = np.zeros((nd, nd))
+    g = np.zeros(nd)
+    hc = np.zeros((nd, nd))
+    gc = np.zeros(nd)
+    lam1 = np.zeros(1)
+    act = np.ones(1, np.bool_)
+    for i in range(p):
+        th = theta[i]
+        h[:] = 0.0
+        g[:] = 0.0
+        e3, e2 = _data_one(th, _angles_one(th, dof_joint, dof_axis, rotation, nj), offsets[i],
+                           parents, scale[i], target_3d[i], s3[i], target_2d[i], s2[i], camera,
+                           joint_dofs, dof_joint, dof_axis, True, h, g)  # fmt: skip
+        el, et, ed = _regular_one(th, lower, upper, prev[i], prev2[i], has_prev[i],
+                                  has_prev2[i], tz, weights, True, h, g)  # fmt: skip
+        total = e3 + e2 + el + et + ed
+        terms[i, 0], terms[i, 1], terms[i, 2], terms[i, 3], terms[i, 4] = e3, e2, el, et, ed
+        lam = lam0
+        for it in range(1, max_iter + 1):
+            iters[i] = it
+            lam1[0] = lam
+            step = damped_steps(h.reshape(1, nd, nd), g.reshape(1, nd), lam1, damping_floor,
+                                free, act)[0]  # fmt: skip
+            cand = th + step
+            last = it == max_iter
+            hc[:] = 0.0
+            gc[:] = 0.0
+            c3, c2 = _data_one(cand, _angles_one(cand, dof_joint, dof_axis, rotation, nj),
+                               offsets[i], parents, scale[i], target_3d[i], s3[i],
+                               target_2d[i], s2[i], camera, joint_dofs, dof_joint, dof_axis,
+                               not last, hc, gc)  # fmt: skip
+            cl, ct, cd = _regular_one(cand, lower, upper, prev[i], prev2[i], has_prev[i],
+                                      has_prev2[i], tz, weights, not last, hc, gc)  # fmt: skip
+            ctotal = c3 + c2 + cl + ct + cd
+            accept = ctotal < total
+            rel_dec = (total - ctotal) / max(total, 1e-30) if accept else 0.0
+            if accept:
+                th[:] = cand
+                total = ctotal
+                terms[i, 0], terms[i, 1], terms[i, 2], terms[i, 3], terms[i, 4] = \
+                    c3, c2, cl, ct, cd  # fmt: skip
+                if not last:
+                    h[:] = hc
+                    g[:] = gc
+                lam = max(lam * 0.3, 1e-7)
+            else:
+                lam = lam * 10.0
+            if (accept and rel_dec < tol) or lam > 1e6:
+                break
+        grads[i] = g
+    return theta, terms, grads, iters
 
 
 @nb.njit(cache=True)
