@@ -46,7 +46,7 @@ class ProposalOptions:
     tile: int = 256
     overlap: float = 0.25
     whole_side: int = 256
-    glance_side: int = 160
+    glance_side: int = 128
     min_score: float = 0.2
     same: float = 0.5
     tile_min_side: int = 320
