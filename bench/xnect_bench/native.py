@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 from xnect.pipeline.association import associate, stage2_input
-from xnect_models.native.joints import JointTree
+from xnect.training.joints import JointTree
 
 INPUT_HW = (320, 512)
 OPENCV_VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
@@ -59,8 +59,8 @@ def export_stage1_models(
     except ImportError as e:
         raise SystemExit("xnect bench backbone: exporting the networks needs torch "
                          "(pip install 'xnect[train]')") from e  # fmt: skip
-    from xnect_models.native.export import export_stage1
-    from xnect_models.native.nets import Stage1Config, Stage1Net, count_parameters
+    from xnect.training.export import export_stage1
+    from xnect.training.nets import Stage1Config, Stage1Net, count_parameters
 
     paths, params = {}, {}
     for core in cores:
@@ -125,7 +125,7 @@ def bench_people(args: argparse.Namespace) -> dict[str, Any]:
     """Per-frame time of the native pipeline with 1 vs 10 people (see the module docstring)."""
     import cv2
     from xnect.pipeline.native import letterbox_input, load_native_estimator
-    from xnect_models.native.targets import render_targets
+    from xnect.training.targets import render_targets
 
     repeats = max(3, int(getattr(args, "frames", 30) or 30))
     threads = int(getattr(args, "threads", 0) or 0)
@@ -146,8 +146,8 @@ def bench_people(args: argparse.Namespace) -> dict[str, Any]:
         if model_dir is None:
             import torch
             from xnect.skeleton import JOINT_NAMES
-            from xnect_models.native.export import write_model_dir
-            from xnect_models.native.nets import Stage1Net, Stage2Net
+            from xnect.training.export import write_model_dir
+            from xnect.training.nets import Stage1Net, Stage2Net
 
             torch.manual_seed(0)
             folder = write_model_dir(Path(tmp), Stage1Net(), Stage2Net(16, 28), tree,

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from importlib.metadata import entry_points
 
 
 def _cmd_skeleton(args: argparse.Namespace) -> int:
@@ -33,14 +34,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve_main(args)
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from xnect_bench.runtime import main as bench_main
-
-    return bench_main(args)
-
-
 def _cmd_train_distill(args: argparse.Namespace) -> int:
-    from xnect_models.native.distill import main as distill_main
+    from xnect.training.distill import main as distill_main
 
     return distill_main(args)
 
@@ -127,38 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_settings_arguments(p)  # one flag per setting, generated from xnect.settings.Settings
     p.set_defaults(func=_cmd_serve)
 
-    p = sub.add_parser("bench", help="benchmarks; prints JSON figures")
-    p.add_argument(
-        "what",
-        nargs="?",
-        default="pipeline",
-        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, all, backbone, "
-        "native_people",
-    )
-    p.add_argument("--cache-dir", default=None)
-    p.add_argument("--frames", type=int, default=30)
-    p.add_argument(
-        "--providers",
-        default=None,
-        help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
-    )
-    p.add_argument("--precision", choices=["fp32", "fp16"], default=None)
-    p.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
-    p.add_argument("--landmarks", choices=["lite", "full", "heavy"], default=None)
-    p.add_argument("--models", default=None, help="native model folder (backbone, native_people)")
-    p.add_argument("--people", default=None, help="people counts, e.g. 1-10 or 1,3,6")
-    p.add_argument("--sessions", default=None, help="concurrent sessions, e.g. 1,2,4,8")
-    p.add_argument("--seconds", type=float, default=None, help="seconds per sessions level")
-    p.add_argument("--batch-window-ms", type=float, default=None)
-    p.add_argument("--no-mediapipe", action="store_true", help="all: leave MediaPipe out")
-    p.add_argument("--video", default=None, help="floor: the real video (default vtest.avi)")
-    p.add_argument("--out", default=None, help="also write the JSON to this file")
-    p.add_argument(
-        "--data",
-        default=None,
-        help="shared test data folder (default: $XNECT_SHARED_DATA or ../shared/data)",
-    )
-    p.set_defaults(func=_cmd_bench)
+    # Commands of other installed packages (plugins: the benchmarks' `xnect bench`), found by
+    # the `xnect.commands` entry point so this package imports none of them.
+    for entry in entry_points(group="xnect.commands"):
+        entry.load()(sub)
 
     train = sub.add_parser("train", help="train the native XNect networks (needs the train extra)")
     tsub = train.add_subparsers(dest="train_command", required=True)

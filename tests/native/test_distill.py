@@ -22,14 +22,14 @@ from xnect.skeleton import NUM_JOINTS
 torch = pytest.importorskip("torch", reason="distillation needs the 'train' extra")
 
 from xnect.pipeline.native import load_native_estimator  # noqa: E402
-from xnect_models.native.data import Augment  # noqa: E402
-from xnect_models.native.distill import (  # noqa: E402
+from xnect.training.data import Augment  # noqa: E402
+from xnect.training.distill import (  # noqa: E402
     DistillOptions,
     collect_frames,
     distill,
     split_holdout,
 )
-from xnect_models.native.train import TrainConfig  # noqa: E402
+from xnect.training.train import TrainConfig  # noqa: E402
 
 
 def test_collect_and_hold_out_the_end_of_each_video(vtest_avi: Path, tmp_path: Path) -> None:

@@ -9,8 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the native networks need the 'train' extra")
 
-from xnect_models.native.export import export_stage1, export_stage2, max_abs_difference  # noqa: E402
-from xnect_models.native.nets import (  # noqa: E402
+from xnect.training.export import export_stage1, export_stage2, max_abs_difference  # noqa: E402
+from xnect.training.nets import (  # noqa: E402
     SELECSLS_TABLE,
     ResNet50Core,
     SelecSLSCore,

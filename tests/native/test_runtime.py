@@ -17,10 +17,10 @@ from xnect.pipeline.native import (  # noqa: E402
     to_frame_poses,
 )
 from xnect.skeleton import JOINT_NAMES  # noqa: E402
-from xnect_models.native.export import write_model_dir  # noqa: E402
-from xnect_models.native.joints import JointTree  # noqa: E402
-from xnect_models.native.nets import Stage1Config, Stage1Net, Stage2Net  # noqa: E402
-from xnect_models.native.targets import render_targets  # noqa: E402
+from xnect.training.export import write_model_dir  # noqa: E402
+from xnect.training.joints import JointTree  # noqa: E402
+from xnect.training.nets import Stage1Config, Stage1Net, Stage2Net  # noqa: E402
+from xnect.training.targets import render_targets  # noqa: E402
 
 TREE = JointTree()
 

@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch", reason="the native training needs the 'train' extra")
 
 from xnect.skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS  # noqa: E402
-from xnect_models.native.data import (  # noqa: E402
+from xnect.training.data import (  # noqa: E402
     MPI_INF_28,
     Augment,
     Sample,
@@ -18,9 +18,9 @@ from xnect_models.native.data import (  # noqa: E402
     load_muco,
     teacher_to_sample,
 )
-from xnect_models.native.joints import JointTree  # noqa: E402
-from xnect_models.native.targets import render_targets  # noqa: E402
-from xnect_models.native.train import (  # noqa: E402
+from xnect.training.joints import JointTree  # noqa: E402
+from xnect.training.targets import render_targets  # noqa: E402
+from xnect.training.train import (  # noqa: E402
     TrainConfig,
     Trainer,
     make_batch,

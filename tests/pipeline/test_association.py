@@ -20,8 +20,8 @@ from xnect.pipeline.association import (
     px_to_cell,
     stage2_input,
 )
-from xnect_models.native.joints import JointTree, bone_vectors, skeleton_index
-from xnect_models.native.targets import render_targets
+from xnect.training.joints import JointTree, bone_vectors, skeleton_index
+from xnect.training.targets import render_targets
 
 TREE = JointTree()
 STRIDE = 8

@@ -1,7 +1,7 @@
 """The XNect native per-frame pipeline: Stage I (SelecSLS, ONNX) → PAF association → Stage II.
 
 Runtime side only (ONNX Runtime + numpy). A model folder is what ``xnect train distill`` (or
-``xnect_models.native.export.write_model_dir``) writes: ``stage1.onnx``, ``stage2.onnx`` and
+``xnect.training.export.write_model_dir``) writes: ``stage1.onnx``, ``stage2.onnx`` and
 ``native.json``. Stage I runs once per frame whatever the number of people; Stage II runs once
 per batch of frames over all people found (paper Section 4).
 """
@@ -16,7 +16,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnxruntime as ort
-from xnect_models.native.joints import JointTree
 
 from xnect.pipeline.association import (
     AssociationParams,
@@ -28,6 +27,7 @@ from xnect.pipeline.association import (
 from xnect.pipeline.schedule import ProposalPlan
 from xnect.pipeline.types import FramePoses, StageClock, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
+from xnect.training.joints import JointTree
 
 MANIFEST = "native.json"
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from xnect.skeleton import JOINT_NAMES
 
 NATIVE_JOINTS: tuple[str, ...] = (

@@ -20,11 +20,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+
 from xnect.pipeline.types import FramePoses, PoseEstimator
 from xnect.skeleton import JOINT_NAMES, LIMB_INDEX
-
-from xnect_models.native.data import Augment, Sample, teacher_to_sample
-from xnect_models.native.joints import JointTree, skeleton_index
+from xnect.training.data import Augment, Sample, teacher_to_sample
+from xnect.training.joints import JointTree, skeleton_index
 
 VIDEO_SUFFIXES = {".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp"}
@@ -301,12 +301,12 @@ def distill(
 ) -> dict[str, Any]:
     """Label → train (resuming from OUT/checkpoint.pt) → export OUT as a model folder → score
     the exported model against the teacher on the held-out frames. ``config`` is a
-    ``xnect_models.native.train.TrainConfig``. Returns the report (also in OUT/report.json)."""
+    ``xnect.training.train.TrainConfig``. Returns the report (also in OUT/report.json)."""
     import torch
-    from xnect.pipeline.native import NativeOptions, load_native_estimator
 
-    from xnect_models.native.export import write_model_dir
-    from xnect_models.native.train import Trainer, loss_summary
+    from xnect.pipeline.native import NativeOptions, load_native_estimator
+    from xnect.training.export import write_model_dir
+    from xnect.training.train import Trainer, loss_summary
 
     torch.set_num_threads(max(1, options.threads))
     out = Path(out)
@@ -392,7 +392,7 @@ def _curve(history: Sequence[dict[str, float]], points: int = 10) -> list[dict[s
 
 def main(args: argparse.Namespace) -> int:
     """``xnect train distill`` handler."""
-    from xnect_models.native.train import TrainConfig
+    from xnect.training.train import TrainConfig
 
     w, h = (int(v) for v in str(args.size).lower().split("x"))
     config = TrainConfig(

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 from torch import Tensor
 from torch.nn import functional
+
 from xnect.pipeline.association import px_to_cell, stage2_input
 from xnect.skeleton import NUM_JOINTS
-
-from xnect_models.native.data import Augment, Sample
-from xnect_models.native.joints import JointTree
-from xnect_models.native.nets import Stage1Config, Stage1Net, Stage2Net
-from xnect_models.native.targets import render_targets
+from xnect.training.data import Augment, Sample
+from xnect.training.joints import JointTree
+from xnect.training.nets import Stage1Config, Stage1Net, Stage2Net
+from xnect.training.targets import render_targets
 
 CHECKPOINT = "checkpoint.pt"
 

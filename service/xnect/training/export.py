@@ -18,7 +18,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from xnect_models.native.joints import JointTree
+from xnect.training.joints import JointTree
 
 MANIFEST = "native.json"
 OPSET = 17

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from xnect.pipeline.association import px_to_cell
 
-from xnect_models.native.joints import JointTree, bone_vectors
+from xnect.pipeline.association import px_to_cell
+from xnect.training.joints import JointTree, bone_vectors
 
 
 @dataclass(frozen=True)

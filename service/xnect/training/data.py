@@ -14,9 +14,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
 
-from xnect_models.native.joints import JointTree, skeleton_index
+from xnect.skeleton import JOINT_NAMES, NUM_JOINTS
+from xnect.training.joints import JointTree, skeleton_index
 
 DEFAULT_TREE = JointTree()
 
