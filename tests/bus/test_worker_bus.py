@@ -3,21 +3,15 @@
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 import zenoh
+from _support.net import free_port
 from xnect.bus import keys
 from xnect.bus.zenoh_bus import WorkerBus, make_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(cond: Any, timeout: float = 10.0) -> None:

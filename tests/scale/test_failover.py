@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,17 +21,12 @@ import cv2
 import httpx
 import pytest
 import zenoh
+from _support.net import free_port
 from xnect_client.bus import zenoh_config
 from xnect_client.discovery import Cluster, WorkerInfo, least_loaded
 
 REPO = Path(__file__).resolve().parents[2]
 API_KEY = "failover-test-key-0123456789"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(cond: object, timeout: float, what: str) -> None:

@@ -1,0 +1,1 @@
+"""Helpers shared by the test folders (on the pytest path: ``from _support.net import ...``)."""
