@@ -14,7 +14,8 @@ ENV DEBIAN_FRONTEND=noninteractive \
     XNECT_PORT=8000 \
     XNECT_PROVIDERS=CUDAExecutionProvider,CPUExecutionProvider \
     XNECT_PRECISION=fp32 \
-    XNECT_LOG_FORMAT=json
+    XNECT_LOG_FORMAT=json \
+    NUMBA_CACHE_DIR=/var/cache/xnect/numba
 
 # python for the worker; node + npm for the TFJS reference runtime used to verify conversions
 RUN apt-get update \
