@@ -53,12 +53,8 @@ def parse_ground_plane(text: str | None) -> GroundPlane | None:
     if text is None:
         return None
     try:
-        vals = [float(v) for v in text.split(",")]
-        if len(vals) not in (2, 3):
-            raise ValueError("expected 2 or 3 numbers")
-        names = ("camera_height_m", "pitch_deg", "roll_deg")
-        return GroundPlane.model_validate(dict(zip(names, vals, strict=False)))
-    except (ValueError, ValidationError) as exc:
+        return GroundPlane.parse(text)
+    except ValueError as exc:  # pydantic's ValidationError included
         raise InputError(
             f"--ground-plane: expected HEIGHT,PITCH[,ROLL] (metres, degrees; height in (0, 20),"
             f" angles in (-90, 90)), got {text!r}"

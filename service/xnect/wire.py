@@ -7,7 +7,7 @@ where they become lists of floats.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -220,6 +220,18 @@ class GroundPlane(BaseModel):
     camera_height_m: float = Field(..., gt=0, lt=20, description="metres above the floor")
     pitch_deg: float = Field(default=0.0, gt=-90, lt=90, description="downward tilt, degrees")
     roll_deg: float = Field(default=0.0, gt=-90, lt=90, description="roll, degrees")
+
+    TEXT_FORM: ClassVar[str] = "HEIGHT,PITCH[,ROLL] (metres, degrees)"
+
+    @classmethod
+    def parse(cls, text: str) -> GroundPlane:
+        """'height,pitch[,roll]' (metres, degrees: ``xnect process --ground-plane``, the clip
+        upload's ``ground_plane``) → GroundPlane; ValueError (pydantic's included) if not."""
+        vals = [float(v) for v in text.split(",")]
+        if len(vals) not in (2, 3):
+            raise ValueError(f"expected 2 or 3 numbers, got {len(vals)}")
+        names = ("camera_height_m", "pitch_deg", "roll_deg")
+        return cls.model_validate(dict(zip(names, vals, strict=False)))
 
 
 class SessionOptions(BaseModel):

@@ -63,7 +63,7 @@ def test_clip_upload_progress_results_and_delete(
     http: httpx.Client, server: ServerProcess, clip_frames: list[Any], tmp_path: Path
 ) -> None:
     path = write_clip(tmp_path / "walk.avi", clip_frames[:30])
-    clip = upload(http, path)
+    clip = upload(http, path, ground_plane="6,25")  # the floor given: it wins
     assert clip["state"] in ("queued", "running")
     assert (clip["width"], clip["height"], clip["frames_total"]) == (768, 576, 30)
     assert clip["video_fps"] == pytest.approx(10.0)
@@ -93,6 +93,8 @@ def test_clip_upload_progress_results_and_delete(
     assert ts == sorted(ts) and ts[1] - ts[0] == pytest.approx(100_000, abs=1000)
     ids = {p["id"] for x in lines for p in x["people"]}
     assert ids and info["people"] == len(ids)
+    assert all(x["floor"]["source"] == "given" and x["floor"]["height_m"] == 6.0 for x in lines)
+    assert all(len(p["world_joints_3d"]) == 28 for x in lines for p in x["people"])
 
     r = http.get(f"/v1/clips/{clip['id']}/result", params={"format": "bvh"}, headers=token)
     assert r.status_code == 200, r.text
@@ -172,4 +174,7 @@ def test_clip_without_tracking_gives_per_frame_jsonl_and_no_bvh(
     assert r.status_code == 422 and "not both" in r.json()["detail"]
     r = http.post("/v1/clips", content=path.read_bytes(), params={"intrinsics": "1,2"})
     assert r.status_code == 422 and "fx,fy,cx,cy" in r.json()["detail"]
+    for bad in ("6", "6,95", "nan,10", "x"):
+        r = http.post("/v1/clips", content=path.read_bytes(), params={"ground_plane": bad})
+        assert r.status_code == 422 and "HEIGHT,PITCH[,ROLL]" in r.json()["detail"], r.text
     http.delete(f"/v1/clips/{clip['id']}", headers=token)

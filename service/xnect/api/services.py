@@ -22,7 +22,6 @@ from xnect.wire import (
     FrameResult,
     SessionCreate,
     SessionLoad,
-    SessionOptions,
     SessionPublic,
     StreamError,
     WorkerStatus,
@@ -42,8 +41,6 @@ from xnect.worker.registry import (
     now_us,
 )
 from xnect.worker.stage3 import (
-    CameraSpec,
-    SessionTracker,
     make_tracker,
     person_stream,
     resolve_camera,
@@ -87,12 +84,9 @@ class Services:
         store = ClipStore(settings.data_dir)
         store.recover()
 
-        def clip_tracker(camera: CameraSpec, options: SessionOptions) -> SessionTracker:
-            return make_tracker(camera, None, options)
-
         schedule = ScheduleOptions.from_settings(settings)
         runner = ClipRunner(
-            store, clip_tracker, metrics, settings.clip_batch, settings.default_fov_deg,
+            store, make_tracker, metrics, settings.clip_batch, settings.default_fov_deg,
             make_stream=lambda options: person_stream(schedule, options),
         )  # fmt: skip
         loop = InferenceLoop(

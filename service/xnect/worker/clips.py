@@ -30,7 +30,7 @@ import numpy as np
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import PoseEstimator, StageTimings
 from xnect.security import new_token
-from xnect.wire import CameraIn, ClipState, FrameResult, SessionOptions
+from xnect.wire import CameraIn, ClipState, FrameResult, GroundPlane, SessionOptions
 from xnect.worker.metrics import Metrics
 from xnect.worker.registry import now_us
 from xnect.worker.stage3 import CameraSpec, SessionTracker, resolve_camera
@@ -59,6 +59,7 @@ CREATE TABLE IF NOT EXISTS clips (
     people INTEGER,
     camera TEXT NOT NULL,
     options TEXT NOT NULL,
+    ground TEXT,
     attempts INTEGER NOT NULL DEFAULT 0,
     created_us INTEGER NOT NULL,
     updated_us INTEGER NOT NULL
@@ -86,6 +87,7 @@ class ClipRow:
     attempts: int
     created_us: int
     updated_us: int
+    ground: str | None = None  # GroundPlane JSON: the floor, when the upload gave it
 
     @property
     def progress(self) -> float:
@@ -149,6 +151,9 @@ class ClipStore:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute(_SCHEMA)
+            columns = {r["name"] for r in self._db.execute("PRAGMA table_info(clips)")}
+            if "ground" not in columns:  # a database from before clips could give the floor
+                self._db.execute("ALTER TABLE clips ADD COLUMN ground TEXT")
 
     def close(self) -> None:
         with self._lock:
@@ -188,18 +193,19 @@ class ClipStore:
 
     def insert(
         self, clip_id: str, filename: str | None, size: int, info: VideoInfo, camera: CameraIn,
-        options: SessionOptions,
+        options: SessionOptions, ground: GroundPlane | None = None,
     ) -> ClipRow:  # fmt: skip
         t = now_us()
         with self._lock:
             self._db.execute(
                 "INSERT INTO clips (id, token, state, filename, bytes, width, height, video_fps,"
-                " frames_total, camera, options, created_us, updated_us)"
-                " VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " frames_total, camera, options, ground, created_us, updated_us)"
+                " VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     clip_id, new_token(), filename, size, info.width, info.height,
                     info.fps, info.frame_count, camera.model_dump_json(),
-                    options.model_dump_json(), t, t,
+                    options.model_dump_json(),
+                    None if ground is None else ground.model_dump_json(), t, t,
                 ),
             )  # fmt: skip
         row = self.get(clip_id)
@@ -315,7 +321,7 @@ class ClipRunner:
     def __init__(
         self,
         store: ClipStore,
-        make_tracker: Callable[[CameraSpec, SessionOptions], SessionTracker],
+        make_tracker: Callable[[CameraSpec, GroundPlane | None, SessionOptions], SessionTracker],
         metrics: Metrics | None,
         batch: int,
         default_fov_deg: float,
@@ -381,11 +387,12 @@ class ClipRunner:
             self.default_fov_deg,
         )
         options = SessionOptions.model_validate_json(row.options)
+        ground = None if row.ground is None else GroundPlane.model_validate_json(row.ground)
         self.store.start(row.id)
         out = (folder / (JSONL_NAME + PARTIAL)).open("w", encoding="utf-8")
         log.info("clip started", extra={"clip": row.id, "attempt": row.attempts + 1})
         return _Run(
-            row=row, cap=cap, tracker=self.make_tracker(camera, options), out=out,
+            row=row, cap=cap, tracker=self.make_tracker(camera, ground, options), out=out,
             stream=self.make_stream(options),
             width=row.width or 0, height=row.height or 0, fps=row.video_fps or 30.0,
             started=time.monotonic(), history=[], ids=set(),

@@ -21,6 +21,7 @@ from xnect.wire import (
     ClipList,
     ClipPublic,
     ErrorBody,
+    GroundPlane,
     Intrinsics,
     SessionOptions,
 )
@@ -93,6 +94,19 @@ def _camera_of(
         ) from exc
 
 
+def _ground_of(text: str | None) -> GroundPlane | None:
+    if text is None:
+        return None
+    try:
+        return GroundPlane.parse(text)
+    except ValueError as exc:  # pydantic's ValidationError included (NaN, out of range)
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"ground_plane {text[:64]!r}: expected {GroundPlane.TEXT_FORM}, height in (0, 20) "
+            "m, angles in (-90, 90)°",
+        ) from exc
+
+
 @router.post(
     "",
     response_model=ClipCreated,
@@ -117,6 +131,10 @@ async def create_clip(
     filename: Annotated[str | None, Query(max_length=255)] = None,
     fov_deg: Annotated[float | None, Query(gt=1, lt=179)] = None,
     intrinsics: Annotated[str | None, Query(description="fx,fy,cx,cy pixels")] = None,
+    ground_plane: Annotated[
+        str | None,
+        Query(max_length=64, description="the floor, if known: height,pitch[,roll] (m, °)"),
+    ] = None,
     tracking: bool = True,
 ) -> ClipCreated:
     """Upload a video (raw body); it is queued and processed when no live frame waits."""
@@ -134,6 +152,7 @@ async def create_clip(
             f"upload of {declared} bytes: the limit is {limit} bytes",
         )
     k, fov = _camera_of(intrinsics, fov_deg)
+    ground = _ground_of(ground_plane)
     if k is not None and fov is not None:
         raise HTTPException(422, "give intrinsics or fov_deg, not both")
     clip_id, folder = services.clips.new_upload()
@@ -173,7 +192,7 @@ async def create_clip(
             msg = "; ".join(e["msg"] for e in exc.errors())
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg[:300]) from exc
         row = services.clips.insert(
-            clip_id, filename, size, info, camera, SessionOptions(tracking=tracking)
+            clip_id, filename, size, info, camera, SessionOptions(tracking=tracking), ground
         )
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
