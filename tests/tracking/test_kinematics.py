@@ -80,6 +80,8 @@ def test_local_rotations_follow_scipy_intrinsic_zxy() -> None:
     qs *= np.where(qs[:, 3:4] < 0, -1, 1)
     np.testing.assert_allclose(q, qs, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    # The closed-form quaternions from the Euler angles are the matrices' rotations.
+    np.testing.assert_allclose(pose.quaternions().reshape(-1, 4), qs, atol=1e-12)
     # Child positions: p_c = p_parent + G_parent @ offset_c.
     for j, p in enumerate(PARENTS[1:], start=1):
         d = pose.positions[:, j] - pose.positions[:, p]

@@ -63,6 +63,13 @@ class GroundPlane:
         z = fwd / np.linalg.norm(fwd)
         return np.stack([np.cross(y, z), y, z])
 
+    @cached_property
+    def world_quaternion(self) -> np.ndarray:
+        """(4,) x, y, z, w: the rotation ``world_rotation`` as a unit quaternion (w ≥ 0)."""
+        from scipy.spatial.transform import Rotation
+
+        return np.asarray(Rotation.from_matrix(self.world_rotation).as_quat(canonical=True))
+
     @property
     def camera_position(self) -> np.ndarray:
         """(3,) the camera centre in the world frame, metres."""

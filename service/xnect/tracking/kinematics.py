@@ -231,10 +231,37 @@ class Pose:
     local: np.ndarray
     world: np.ndarray
     axes: np.ndarray
+    angles: np.ndarray | None = None  # (P, J, 3) the local Euler angles [x, y, z]
 
     def quaternions(self) -> np.ndarray:
-        """(P, J, 4) parent-relative unit quaternions x, y, z, w."""
-        return matrix_to_quaternion(self.local)
+        """(P, J, 4) parent-relative unit quaternions x, y, z, w (w ≥ 0): from the Euler
+        angles in closed form, q = q_z(z) ⊗ q_x(x) ⊗ q_y(y), else from the matrices."""
+        if self.angles is None:
+            return matrix_to_quaternion(self.local)
+        half = 0.5 * self.angles
+        c, s = np.cos(half), np.sin(half)
+        zero = np.zeros_like(c[..., 0])
+        qz = np.stack([zero, zero, s[..., 2], c[..., 2]], axis=-1)
+        qx = np.stack([s[..., 0], zero, zero, c[..., 0]], axis=-1)
+        qy = np.stack([zero, s[..., 1], zero, c[..., 1]], axis=-1)
+        return canonical_quaternions(quaternion_product(quaternion_product(qz, qx), qy))
+
+
+def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b of quaternions (..., 4) x, y, z, w (the rotation b, then a)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=-1)  # fmt: skip
+
+
+def canonical_quaternions(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions with w ≥ 0 (q and −q are the same rotation)."""
+    return np.where(q[..., 3:] < 0, -q, q)
 
 
 def bone_offsets(lengths: np.ndarray, rest_offsets: np.ndarray = REST_OFFSETS) -> np.ndarray:
@@ -268,13 +295,13 @@ def forward_kinematics(
     # joint, G_child = G_parent @ R_child, p_child = p_parent + G_parent @ offset_child, and
     # the world axis of each Euler angle (z: column z of G_parent, x: G_parent Rz e_x,
     # y: G_parent Rz Rx e_y; the root's parent frame is the camera).
+    angles = euler_angles(theta).astype(np.float64)
     local, world, rel, axes = kernels.forward_kinematics(
-        euler_angles(theta).astype(np.float64), np.ascontiguousarray(offsets, np.float64),
-        _PARENT_ARR,
-    )  # fmt: skip
+        angles, np.ascontiguousarray(offsets, np.float64), _PARENT_ARR
+    )
     s = np.ones(p) if scale is None else scale
     positions = theta[:, None, 0:3] + s[:, None, None] * rel
-    return Pose(positions=positions, local=local, world=world, axes=axes)
+    return Pose(positions=positions, local=local, world=world, axes=axes, angles=angles)
 
 
 def clip_to_limits(theta: np.ndarray) -> np.ndarray:

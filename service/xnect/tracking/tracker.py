@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
@@ -44,8 +43,10 @@ from xnect.tracking.identity import (
 from xnect.tracking.kinematics import (
     NUM_DOFS,
     bone_offsets,
+    canonical_quaternions,
     clip_to_limits,
     forward_kinematics,
+    quaternion_product,
     rest_lengths,
 )
 from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams, filter_many
@@ -616,8 +617,9 @@ class Tracker:
         quats = pose.quaternions()
         px = self.camera.project(pose.positions)
         placed = self._place(tracks, pose.positions, t_us)
-        world_rot = np.einsum("ab,pbc->pac", placed.plane.world_rotation, pose.world[:, 0])
-        world_q = Rotation.from_matrix(world_rot).as_quat()
+        # The root's world rotation: the camera-to-world rotation after the camera-relative root.
+        world_q = canonical_quaternions(quaternion_product(placed.plane.world_quaternion[None],
+                                                           quats[:, 0]))  # fmt: skip
         conf = np.stack([tr.conf for tr in tracks])
         finite = np.stack([tr.finite_3d for tr in tracks])
         state = np.where(

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from xnect.tracking.floor import Floor
 from xnect.tracking.tracker import TrackedPerson
@@ -41,7 +40,7 @@ def tracked_to_wire(person: TrackedPerson) -> PersonResult:
 def floor_to_wire(floor: Floor) -> FloorResult:
     """The tracker's floor → its wire form (angles in degrees, 4–6 decimals)."""
     plane = floor.plane
-    q = Rotation.from_matrix(plane.world_rotation).as_quat()
+    q = plane.world_quaternion
     return FloorResult(
         normal=rounded(plane.up, 6),
         height_m=round(plane.camera_height, 4),
