@@ -6,6 +6,7 @@ Read-only and token-free: anyone on the bus can watch (the bus is a trusted netw
 from __future__ import annotations
 
 import json
+import os
 import queue
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -22,14 +23,24 @@ def skeletons_key(session_id: str) -> str:
     return f"{PREFIX}/sessions/{session_id}/skeletons"
 
 
-def zenoh_config(connect: Sequence[str], mode: str = "client") -> Any:
-    """A zenoh config that connects to the given endpoints only (no multicast scouting)."""
+def zenoh_config(
+    connect: Sequence[str], mode: str = "client", login: tuple[str, str] | None = None
+) -> Any:
+    """A zenoh config that connects to the given endpoints only (no multicast scouting).
+    login: (user, password) for a worker or router that requires one (default:
+    ``$XNECT_ZENOH_USER`` / ``$XNECT_ZENOH_PASSWORD`` when both are set)."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if login is None:
+        user, password = os.environ.get("XNECT_ZENOH_USER"), os.environ.get("XNECT_ZENOH_PASSWORD")
+        login = (user, password) if user and password is not None else None
+    if login is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(login[0]))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(login[1]))
     return conf
 
 

@@ -74,6 +74,17 @@ class Settings(BaseSettings):
         default_factory=list, description="zenoh router endpoints to connect to"
     )
     zenoh_multicast_scouting: bool = Field(False, description="zenoh multicast discovery")
+    zenoh_users_file: Path | None = Field(
+        None,
+        description="zenoh user/password file (a 'user:password' line each): peers and clients "
+        "must log in to the worker's zenoh with one of them (zenoh's usrpwd authentication)",
+    )
+    zenoh_user: str | None = Field(
+        None, description="the worker's own zenoh user, to log in to routers that require one"
+    )
+    zenoh_password: str | None = Field(
+        None, description="the worker's own zenoh password (with --zenoh-user)"
+    )
 
     max_sessions: int = Field(16, ge=1, description="live sessions at once")
     session_idle_s: float = Field(120.0, gt=0, description="idle sessions expire after this")
@@ -130,6 +141,14 @@ class Settings(BaseSettings):
                 f"host {self.host!r} is not loopback: refusing to start without an API key "
                 "(set --api-key or XNECT_API_KEYS)"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _zenoh_login_complete(self) -> Settings:
+        if (self.zenoh_user is None) != (self.zenoh_password is None):
+            raise ValueError("zenoh_user and zenoh_password: give both or neither")
+        if self.zenoh_users_file is not None and not self.zenoh_users_file.is_file():
+            raise ValueError(f"zenoh_users_file {self.zenoh_users_file}: no such file")
         return self
 
     @property

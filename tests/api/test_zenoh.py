@@ -96,3 +96,45 @@ def test_frames_over_zenoh_give_skeletons_and_bad_frames_give_errors(
     assert gone[0]["code"] == "unknown_session"
     for entity in (sub, esub, gone_sub, pub):
         entity.undeclare()
+
+
+def test_with_a_users_file_only_logged_in_clients_read_the_bus(
+    tmp_path: Any, vtest_jpegs: list[bytes]
+) -> None:
+    """A worker started with --zenoh-users-file: a client without a login, or with a wrong
+    password, cannot connect at all (the SDK's zenoh config); a peer without a login connects
+    but receives nothing on every session's keys and cannot see the worker; a client logged
+    in receives the skeletons of frames posted over HTTP."""
+    from xnect_client.bus import zenoh_config
+
+    users = tmp_path / "zenoh_users.txt"
+    users.write_text("viewer:correct-horse-battery\n")
+    srv = ServerProcess(tmp_path / "worker", "--zenoh-users-file", str(users)).start()
+    try:
+        for login in (None, ("viewer", "nope")):
+            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                zenoh.open(zenoh_config([srv.zenoh], login=login))
+        with httpx.Client(base_url=srv.url, timeout=60) as http, \
+                zenoh.open(make_config(connect=[srv.zenoh])) as peer, \
+                zenoh.open(zenoh_config([srv.zenoh], login=("viewer", "correct-horse-battery"))
+                           ) as viewer:  # fmt: skip
+            s = create_session(http)
+            _, stranger = collect(peer, "xnect/v1/sessions/**")
+            _, allowed = collect(viewer, "xnect/v1/sessions/**")
+            time.sleep(0.8)
+            for i in range(3):
+                r = http.post(
+                    f"/v1/sessions/{s['id']}/frames", content=vtest_jpegs[i],
+                    headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},
+                    params={"seq": i, "timestamp_us": 1000 + i * 100_000},
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+            wait_len(allowed, 3)
+            time.sleep(0.5)
+            assert stranger == []
+            assert all(m["session_id"] == s["id"] for m in allowed)
+            workers = "xnect/v1/workers/*"
+            assert [r for r in peer.liveliness().get(workers, timeout=2) if r.ok] == []
+            assert len([r for r in viewer.liveliness().get(workers, timeout=2) if r.ok]) == 1
+    finally:
+        srv.stop()

@@ -39,7 +39,9 @@ def _zenoh_bus(services: Services) -> Iterator[None]:
 
             from xnect.bus.zenoh_bus import WorkerBus, make_config
 
-            conf = make_config(s.zenoh_listen, s.zenoh_connect, s.zenoh_multicast_scouting)
+            login = None if s.zenoh_user is None else (s.zenoh_user, s.zenoh_password or "")
+            conf = make_config(s.zenoh_listen, s.zenoh_connect, s.zenoh_multicast_scouting,
+                               users_file=s.zenoh_users_file, login=login)  # fmt: skip
             zsession = stack.enter_context(zenoh.open(conf))
             bus = WorkerBus(
                 zsession, s.worker_id, services.handle_zenoh_frame, services.status_json

@@ -10,6 +10,7 @@ import json
 import logging
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -24,9 +25,15 @@ def make_config(
     connect: list[str] | None = None,
     multicast_scouting: bool = False,
     mode: str = "peer",
+    users_file: Path | None = None,
+    login: tuple[str, str] | None = None,
 ) -> zenoh.Config:
     """A zenoh config with explicit endpoints (e.g. ``tcp/127.0.0.1:7447``). Without listen
-    endpoints a peer listens on loopback only (zenoh's own default is every interface)."""
+    endpoints a peer listens on loopback only (zenoh's own default is every interface).
+
+    users_file: zenoh's usrpwd dictionary ('user:password' lines): whoever connects must log
+    in with one of them, or gets no session (nothing published here reaches it). login: this
+    session's own (user, password) for peers and routers that require a login."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
@@ -36,6 +43,11 @@ def make_config(
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if users_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(users_file)))
+    if login is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(login[0]))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(login[1]))
     return conf
 
 
