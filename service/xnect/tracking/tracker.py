@@ -658,86 +658,41 @@ class Tracker:
     def _place(self, tracks: list[_Track], positions: np.ndarray, t_us: int) -> _Placed:
         """Place the fitted people (positions (P, J, 3), camera frame, from the reprojection
         fit) on the floor: feed the floor estimate with their planted feet, take each person's
-        distance from its planted foot where the floor is known (fused with the fit's distance
-        by their variances, in log distance), filter the root on the floor, and express
-        everything in both frames."""
+        distance from its planted foot where the floor is known (``distance_from_feet``),
+        filter the root on the floor (``_filter_roots``), and express everything in both
+        frames."""
         opt = self.options
-        n = len(tracks)
-        boxes = np.stack([tr.box for tr in tracks])
-        box_h = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
-        ankles_seen = np.stack([tr.conf[_ANKLES] for tr in tracks]).min(axis=1)
+        box_h = np.maximum(np.array([tr.box[3] - tr.box[1] for tr in tracks]), 1.0)
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
+        seen = np.stack([tr.conf[_ANKLES] for tr in tracks]).min(axis=1) >= opt.tracked_confidence
+        rows = np.flatnonzero(seen)
         k, _ = planted_feet(positions, self._floor.floor.plane)
-        ev = ankles_seen >= opt.tracked_confidence
-        rows = np.flatnonzero(ev)
         self._floor.add(positions[rows, FOOT_JOINTS[k[rows]]], FOOT_HEIGHTS[k[rows]],
                         np.array([tracks[i].id for i in rows], np.int64))  # fmt: skip
-        floor = self._floor.floor
-        plane = floor.plane
-        up, h = plane.up, plane.camera_height
-        # Each person's true size relative to the fit (log), a constant refined by every
-        # floor measurement of its distance; this frame's distance fuses that size with this
-        # frame's floor measurement (the fit's own frame-to-frame jitter: 3 px of box height).
+        plane = self._floor.floor.plane
         log_size = np.array([0.0 if tr.log_size is None else tr.log_size for tr in tracks])
         var_size = np.array([opt.size_sigma**2 if tr.log_size is None else tr.size_var
                              for tr in tracks]) + opt.size_drift**2  # fmt: skip
-        var_pred = var_size + (3.0 / box_h) ** 2
-        log_k = log_size.copy()
-        sd_log = np.sqrt(var_pred)
-        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
-        if opt.place_on_floor and self._floor.found:
-            k, _ = planted_feet(positions, plane)
-            foot = positions[np.arange(n), FOOT_JOINTS[k]]
-            c = FOOT_HEIGHTS[k]
-            dist = np.linalg.norm(foot, axis=1)
-            sin_b = -(foot @ up) / np.maximum(dist, 1e-9)  # the foot's angle below the horizon
-            with np.errstate(divide="ignore", invalid="ignore"):
-                log_floor = np.log((c - h) / (foot @ up))
-                cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
-            # The plane's own error is common to every frame and person (and to the sizes
-            # learnt from it), so only the foot's own noise weighs against the fit's.
-            var_floor = (cot_b * foot_px / self.camera.fy) ** 2 + (opt.contact_sigma / (h - c)) ** 2
-            ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
-            m = np.where(ok, log_floor, 0.0)
-            var_floor = np.where(ok, var_floor, 1.0)
-            w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
-            log_k = (w_floor * m + w_pred * log_size) / (w_floor + w_pred)
-            sd_log = 1.0 / np.sqrt(w_floor + w_pred)
-            gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
-            log_size = log_size + gain * (m - log_size)
-            var_size = (1.0 - gain) * var_size
+        use_floor = opt.place_on_floor and self._floor.found
+        d = distance_from_feet(positions, plane if use_floor else None, box_h, log_size,
+                               var_size, self.camera.fy, opt)  # fmt: skip
         for i, tr in enumerate(tracks):
-            tr.log_size, tr.size_var = float(log_size[i]), float(var_size[i])
-        size = np.exp(log_size)
-        kk = np.exp(log_k)
+            tr.log_size, tr.size_var = float(d.log_size[i]), float(d.var_size[i])
+        size = np.exp(d.log_size)
         rot = plane.world_rotation
-        root_w = plane.to_world(positions[:, 0] * kk[:, None])  # (P, 3)
-        # The floor position: a constant-velocity filter, batched over people.
+        root_w = plane.to_world(positions[:, 0] * np.exp(d.log_distance)[:, None])  # (P, 3)
         xz = root_w[:, [0, 2]]
         horiz = np.linalg.norm(xz, axis=1)
+        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
         r = roots.ray_covariance(
             np.where(horiz[:, None] > 1e-6, xz, [[0.0, 1.0]]),
-            horiz * sd_log + 0.02,
+            horiz * d.sd_log + 0.02,
             horiz * foot_px / self.camera.fx + 0.02,
         )
-        fresh = np.array([tr.root_x is None for tr in tracks])
-        x = np.stack([tr.root_x if tr.root_x is not None else np.zeros(4) for tr in tracks])
-        cov = np.stack([tr.root_cov for tr in tracks])
-        dt = np.array([(t_us - tr.root_us) * 1e-6 for tr in tracks])
-        x, cov = roots.predict(x, cov, dt, opt.roots)
-        skipped = np.array([tr.root_outliers for tr in tracks])
-        x, cov, outlier = roots.correct(x, cov, xz, r, skipped, opt.roots)
-        x0, cov0 = roots.start(xz, r, opt.roots)
-        restart = fresh | (not opt.place_on_floor)
-        x = np.where(restart[:, None], x0, x)
-        cov = np.where(restart[:, None, None], cov0, cov)
-        outlier &= ~restart
-        t_s = t_us * 1e-6
-        height = filter_many([tr.f_height for tr in tracks], root_w[:, 1:2], t_s)[:, 0]
-        for i, tr in enumerate(tracks):
-            tr.root_x, tr.root_cov, tr.root_us = x[i], cov[i], t_us
-            tr.root_outliers = tr.root_outliers + 1 if outlier[i] else 0
-        if not opt.place_on_floor:
+        x, cov, outlier = self._filter_roots(tracks, xz, r, t_us)
+        if opt.place_on_floor:
+            height = filter_many([tr.f_height for tr in tracks], root_w[:, 1:2], t_us * 1e-6)[:, 0]
+        else:
             height = root_w[:, 1]
         root_f = np.stack([x[:, 0], height, x[:, 1]], axis=1)
         rel_w = ((positions - positions[:, :1]) * size[:, None, None]) @ rot.T
@@ -746,6 +701,85 @@ class Tracker:
         sd = roots.position_sd(cov)
         state = np.where((sd > opt.roots.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
         return _Placed(plane, camera, world, size, state, sd)
+
+    def _filter_roots(
+        self, tracks: list[_Track], xz: np.ndarray, r: np.ndarray, t_us: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One step of the floor-position filter for every track at once (``roots.py``):
+        measurements xz (P, 2) with covariances r (P, 2, 2). Returns the states (P, 4),
+        covariances (P, 4, 4) and which measurements were skipped (P,) bool; new (or
+        re-initialised) tracks, and every track without floor placement, start at their
+        measurement."""
+        opt = self.options
+        fresh = np.array([tr.root_x is None for tr in tracks]) | (not opt.place_on_floor)
+        x = np.stack([tr.root_x if tr.root_x is not None else np.zeros(4) for tr in tracks])
+        cov = np.stack([tr.root_cov for tr in tracks])
+        dt = np.array([(t_us - tr.root_us) * 1e-6 for tr in tracks])
+        x, cov = roots.predict(x, cov, dt, opt.roots)
+        skipped = np.array([tr.root_outliers for tr in tracks])
+        x, cov, outlier = roots.correct(x, cov, xz, r, skipped, opt.roots)
+        x0, cov0 = roots.start(xz, r, opt.roots)
+        x = np.where(fresh[:, None], x0, x)
+        cov = np.where(fresh[:, None, None], cov0, cov)
+        outlier &= ~fresh
+        for i, tr in enumerate(tracks):
+            tr.root_x, tr.root_cov, tr.root_us = x[i], cov[i], t_us
+            tr.root_outliers = tr.root_outliers + 1 if outlier[i] else 0
+        return x, cov, outlier
+
+
+@dataclass(frozen=True)
+class FeetDistance:
+    """Per person (P,): log_distance, the log factor on the fit's distance this frame;
+    sd_log, its standard deviation; log_size / var_size, the person's learnt log size factor
+    and its variance after this frame."""
+
+    log_distance: np.ndarray
+    sd_log: np.ndarray
+    log_size: np.ndarray
+    var_size: np.ndarray
+
+
+def distance_from_feet(
+    positions: np.ndarray,
+    plane: GroundPlane | None,
+    box_h: np.ndarray,
+    log_size: np.ndarray,
+    var_size: np.ndarray,
+    fy: float,
+    opt: TrackerOptions,
+) -> FeetDistance:
+    """Each person's distance this frame (positions (P, J, 3) from the fit; box heights (P,)
+    px; the learnt log size factors (P,) and their variances). The size is a constant per
+    person, refined by every floor measurement of its distance (a static Kalman filter); this
+    frame's distance fuses that size (plus the fit's own jitter, 3 px of box height) with the
+    distance at which the planted foot's ray meets the floor, by their variances. The foot's
+    noise: its pixel noise × cot(angle below the horizon), plus ``contact_sigma`` over the
+    camera height; the plane's own error is common to every frame and person (and to the
+    sizes learnt from it), so it does not weigh here. plane None: no floor, the size alone."""
+    var_pred = var_size + (3.0 / box_h) ** 2
+    if plane is None:
+        return FeetDistance(log_size.copy(), np.sqrt(var_pred), log_size, var_size)
+    n = len(positions)
+    up, h = plane.up, plane.camera_height
+    k, _ = planted_feet(positions, plane)
+    foot = positions[np.arange(n), FOOT_JOINTS[k]]
+    c = FOOT_HEIGHTS[k]
+    dist = np.linalg.norm(foot, axis=1)
+    sin_b = -(foot @ up) / np.maximum(dist, 1e-9)  # the foot's angle below the horizon
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_floor = np.log((c - h) / (foot @ up))
+        cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
+    foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
+    var_floor = (cot_b * foot_px / fy) ** 2 + (opt.contact_sigma / (h - c)) ** 2
+    ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
+    m = np.where(ok, log_floor, 0.0)
+    var_floor = np.where(ok, var_floor, 1.0)
+    w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
+    log_distance = (w_floor * m + w_pred * log_size) / (w_floor + w_pred)
+    gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
+    return FeetDistance(log_distance, 1.0 / np.sqrt(w_floor + w_pred),
+                        log_size + gain * (m - log_size), (1.0 - gain) * var_size)  # fmt: skip
 
 
 @dataclass(frozen=True)
