@@ -196,6 +196,10 @@ def cmd_upload(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else Path(args.file).with_suffix(".jsonl")
     intrinsics = _parse_floats(args.intrinsics, 4, "--intrinsics")
+    ground = None
+    if args.ground_plane is not None:
+        n = len(args.ground_plane.split(","))
+        ground = _parse_floats(args.ground_plane, n if n in (2, 3) else 2, "--ground-plane")
     size = Path(args.file).stat().st_size if Path(args.file).is_file() else None
     with _client(args) as client:
         with tqdm(total=size, unit="B", unit_scale=True, desc="upload", file=sys.stderr,
@@ -207,7 +211,8 @@ def cmd_upload(args: argparse.Namespace) -> int:
                 done[0] = sent
 
             clip = client.upload_clip(args.file, fov_deg=args.fov, intrinsics=intrinsics,
-                                      tracking=not args.no_track, progress=on_bytes)  # fmt: skip
+                                      tracking=not args.no_track, progress=on_bytes,
+                                      ground_plane=ground)  # fmt: skip
         _log(f"clip {clip.id} {clip.state}")
         with tqdm(total=clip.frames_total, unit="frame", desc="process", file=sys.stderr,
                   disable=args.quiet) as bar:  # fmt: skip
@@ -375,6 +380,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="motion.bvh or motion.jsonl (default FILE.jsonl)")
     p.add_argument("--fov", type=float, default=None)
     p.add_argument("--intrinsics", default=None)
+    p.add_argument(
+        "--ground-plane",
+        default=None,
+        metavar="HEIGHT,PITCH[,ROLL]",
+        help="the floor, if known (m, degrees); default: the worker finds it",
+    )
     p.add_argument("--no-track", action="store_true")
     p.add_argument("--timeout", type=float, default=None, help="seconds to wait for the result")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

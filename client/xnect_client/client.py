@@ -223,8 +223,11 @@ class Client:
         intrinsics: Sequence[float] | None = None,
         tracking: bool = True,
         progress: Progress | None = None,
+        ground_plane: Sequence[float] | None = None,
     ) -> ClipCreated:
-        """Upload a video file (streamed); `progress(bytes_sent, total)` is called per chunk."""
+        """Upload a video file (streamed); `progress(bytes_sent, total)` is called per chunk.
+        ground_plane: the floor if known, (camera height m, pitch °[, roll °]); else the
+        worker finds it from the people's feet."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"clip {path}: no such file")
@@ -234,6 +237,8 @@ class Client:
             params["fov_deg"] = fov_deg
         if intrinsics is not None:
             params["intrinsics"] = ",".join(str(float(v)) for v in intrinsics)
+        if ground_plane is not None:
+            params["ground_plane"] = ",".join(str(float(v)) for v in ground_plane)
 
         # The route and the key first (a wrong --url or key fails before the file is sent).
         self._request("GET", "/v1/clips")

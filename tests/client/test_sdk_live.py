@@ -191,8 +191,10 @@ def test_cli_upload_and_subscribe(server: LiveServer, short_clip: Path, frames: 
                                   tmp_path: Path) -> None:  # fmt: skip
     out = tmp_path / "cli.jsonl"
     assert cli_main(["--url", server.url, "upload", str(short_clip), "--out", str(out),
-                     "--quiet"]) == 0  # fmt: skip
-    assert len(out.read_text().splitlines()) == 12
+                     "--quiet", "--ground-plane", "6,25"]) == 0  # fmt: skip
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(lines) == 12
+    assert all(x["floor"]["source"] == "given" and x["floor"]["pitch_deg"] == 25.0 for x in lines)
 
     h, w = frames[0].shape[:2]
     record = tmp_path / "record.jsonl"
