@@ -27,7 +27,13 @@ from xnect.pipeline.types import FramePoses
 from xnect.skeleton import NUM_JOINTS
 from xnect.tracking.camera import Camera, GroundPlane
 from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, planted_feet
-from xnect.tracking.kinematics import DOF_LAYOUT, NUM_DOFS, bone_offsets, forward_kinematics
+from xnect.tracking.kinematics import (
+    DOF_LAYOUT,
+    NUM_DOFS,
+    bone_offsets,
+    forward_kinematics,
+    rest_lengths,
+)
 from xnect.tracking.tracker import TrackedPerson, Tracker, TrackerOptions
 
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
@@ -144,7 +150,7 @@ def _walkers(
     # The body upright in the world: its root rotation is the world's, seen from the camera.
     from scipy.spatial.transform import Rotation
 
-    offsets = bone_offsets(np.tile(np.linalg.norm(_rest(), axis=1), (people, 1)))
+    offsets = bone_offsets(np.tile(rest_lengths(), (people, 1)))
     joints = np.zeros((frames, people, NUM_JOINTS, 3))
     # Level-camera frame → world is diag(-1, -1, 1); the camera-frame root rotation of an
     # upright person yawed by a about world y is rot^T · Ry_world(a) · diag(-1, -1, 1).
@@ -163,12 +169,6 @@ def _walkers(
         th[i, :, 0:3] -= above[:, None] * ground.up[None]  # lowest foot planted
         joints[i] = forward_kinematics(th[i], offsets, size).positions
     return th, size, joints
-
-
-def _rest() -> np.ndarray:
-    from xnect.skeleton import REST_OFFSETS
-
-    return np.asarray(REST_OFFSETS)
 
 
 def synthetic(

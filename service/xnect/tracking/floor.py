@@ -64,17 +64,6 @@ class Floor:
         sd = np.array([math.radians(1.0), math.radians(1.0), 0.02 * plane.camera_height])
         return cls(plane, np.diag(sd**2), 1.0, "given")
 
-    @property
-    def sd(self) -> np.ndarray:
-        """(3,) standard deviations of pitch (rad), roll (rad), camera height (m)."""
-        return np.asarray(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)))
-
-    def distance_variance(self, rays: np.ndarray, heights: np.ndarray) -> np.ndarray:
-        """Variance (N,) of the log distance at which unit rays (N, 3) meet the plane at
-        ``heights`` (N,) metres above it, from the plane's own uncertainty."""
-        g = log_distance_gradient(self.plane, rays, heights)
-        return np.asarray(np.einsum("na,ab,nb->n", g, self.covariance, g))
-
 
 def log_distance_gradient(plane: GroundPlane, rays: np.ndarray, heights: np.ndarray) -> np.ndarray:
     """(N, 3): ∂ log(distance along each unit ray (N, 3) to the plane at heights (N,)) / ∂
@@ -242,19 +231,18 @@ class FloorEstimator:
         if self.given is not None:
             return
         m = self.options.max_points
-        for p, h, who in zip(feet, heights, people, strict=True):
-            i = self._count % m
-            self._points[i], self._offsets[i], self._people[i] = p, h, who
-            self._count += 1
+        at = (self._count + np.arange(len(feet))) % m  # a ring: the oldest feet go first
+        self._points[at], self._offsets[at], self._people[at] = feet, heights, people
+        self._count += len(feet)
         self._since_fit += 1
         self._new += len(feet)
         o = self.options
         held = min(self._count, m)
         due = self._since_fit >= o.refit_every and self._new >= o.refit_share * held
         if due and self._count >= o.min_points and _covers_an_area(self._points[:held]):
-            k = held
             last = self.floor.plane if self.floor.source == "estimated" else None
-            self.floor = fit_floor(self._points[:k], self._offsets[:k], self._people[:k], o, last)
+            self.floor = fit_floor(self._points[:held], self._offsets[:held],
+                                   self._people[:held], o, last)  # fmt: skip
             self._since_fit = self._new = 0
             if self.found_at is None and self.found:
                 self.found_at = self._frames - 1

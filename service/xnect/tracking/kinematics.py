@@ -231,13 +231,11 @@ class Pose:
     local: np.ndarray
     world: np.ndarray
     axes: np.ndarray
-    angles: np.ndarray | None = None  # (P, J, 3) the local Euler angles [x, y, z]
+    angles: np.ndarray  # (P, J, 3) the local Euler angles [x, y, z]
 
     def quaternions(self) -> np.ndarray:
-        """(P, J, 4) parent-relative unit quaternions x, y, z, w (w ≥ 0): from the Euler
-        angles in closed form, q = q_z(z) ⊗ q_x(x) ⊗ q_y(y), else from the matrices."""
-        if self.angles is None:
-            return matrix_to_quaternion(self.local)
+        """(P, J, 4) parent-relative unit quaternions x, y, z, w (w ≥ 0), from the Euler
+        angles in closed form: q = q_z(z) ⊗ q_x(x) ⊗ q_y(y)."""
         half = 0.5 * self.angles
         c, s = np.cos(half), np.sin(half)
         zero = np.zeros_like(c[..., 0])

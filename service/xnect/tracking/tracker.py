@@ -666,16 +666,20 @@ class Tracker:
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
         seen = np.stack([tr.conf[_ANKLES] for tr in tracks]).min(axis=1) >= opt.tracked_confidence
         rows = np.flatnonzero(seen)
-        k, _ = planted_feet(positions, self._floor.floor.plane)
-        self._floor.add(positions[rows, FOOT_JOINTS[k[rows]]], FOOT_HEIGHTS[k[rows]],
+        before = self._floor.floor.plane
+        feet, _ = planted_feet(positions, before)
+        self._floor.add(positions[rows, FOOT_JOINTS[feet[rows]]], FOOT_HEIGHTS[feet[rows]],
                         np.array([tracks[i].id for i in rows], np.int64))  # fmt: skip
         plane = self._floor.floor.plane
+        if plane is not before:  # refitted this frame: the planted feet over the new plane
+            feet, _ = planted_feet(positions, plane)
         log_size = np.array([0.0 if tr.log_size is None else tr.log_size for tr in tracks])
         var_size = np.array([opt.size_sigma**2 if tr.log_size is None else tr.size_var
                              for tr in tracks]) + opt.size_drift**2  # fmt: skip
         use_floor = opt.place_on_floor and self._floor.found
-        d = distance_from_feet(positions, plane if use_floor else None, box_h, log_size,
-                               var_size, self.camera.fy, opt)  # fmt: skip
+        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
+        d = distance_from_feet(positions, feet, plane if use_floor else None, box_h, foot_px,
+                               log_size, var_size, self.camera.fy, opt)  # fmt: skip
         for i, tr in enumerate(tracks):
             tr.log_size, tr.size_var = float(d.log_size[i]), float(d.var_size[i])
         size = np.exp(d.log_size)
@@ -683,7 +687,6 @@ class Tracker:
         root_w = plane.to_world(positions[:, 0] * np.exp(d.log_distance)[:, None])  # (P, 3)
         xz = root_w[:, [0, 2]]
         horiz = np.linalg.norm(xz, axis=1)
-        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
         r = roots.ray_covariance(
             np.where(horiz[:, None] > 1e-6, xz, [[0.0, 1.0]]),
             horiz * d.sd_log + 0.02,
@@ -742,15 +745,19 @@ class FeetDistance:
 
 def distance_from_feet(
     positions: np.ndarray,
+    feet: np.ndarray,
     plane: GroundPlane | None,
     box_h: np.ndarray,
+    foot_px: np.ndarray,
     log_size: np.ndarray,
     var_size: np.ndarray,
     fy: float,
     opt: TrackerOptions,
 ) -> FeetDistance:
-    """Each person's distance this frame (positions (P, J, 3) from the fit; box heights (P,)
-    px; the learnt log size factors (P,) and their variances). The size is a constant per
+    """Each person's distance this frame (positions (P, J, 3) from the fit; feet (P,): each
+    one's planted foot, an index into FOOT_JOINTS (``planted_feet`` over ``plane``); box
+    heights (P,) px and the planted foot's pixel noise foot_px (P,); the learnt log size
+    factors (P,) and their variances). The size is a constant per
     person, refined by every floor measurement of its distance (a static Kalman filter); this
     frame's distance fuses that size (plus the fit's own jitter, 3 px of box height) with the
     distance at which the planted foot's ray meets the floor, by their variances. The foot's
@@ -760,17 +767,14 @@ def distance_from_feet(
     var_pred = var_size + (3.0 / box_h) ** 2
     if plane is None:
         return FeetDistance(log_size.copy(), np.sqrt(var_pred), log_size, var_size)
-    n = len(positions)
     up, h = plane.up, plane.camera_height
-    k, _ = planted_feet(positions, plane)
-    foot = positions[np.arange(n), FOOT_JOINTS[k]]
-    c = FOOT_HEIGHTS[k]
+    foot = positions[np.arange(len(positions)), FOOT_JOINTS[feet]]
+    c = FOOT_HEIGHTS[feet]
     dist = np.linalg.norm(foot, axis=1)
     sin_b = -(foot @ up) / np.maximum(dist, 1e-9)  # the foot's angle below the horizon
     with np.errstate(divide="ignore", invalid="ignore"):
         log_floor = np.log((c - h) / (foot @ up))
         cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
-    foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
     var_floor = (cot_b * foot_px / fy) ** 2 + (opt.contact_sigma / (h - c)) ** 2
     ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
     m = np.where(ok, log_floor, 0.0)
