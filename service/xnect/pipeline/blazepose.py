@@ -248,13 +248,15 @@ def crop_rois(
             f"frame_bgr: expected (H, W, 3) uint8, got {frame_bgr.shape} {frame_bgr.dtype}"
         )
     affines = roi_affines(rois, size)
-    crops = np.empty((len(rois), size, size, 3), dtype=np.float32)
+    pixels = np.empty((len(rois), size, size, 3), dtype=np.uint8)
     for i, a in enumerate(affines):
-        crop = cv2.warpAffine(
-            frame_bgr, a, (size, size), flags=cv2.INTER_LINEAR,
+        cv2.warpAffine(
+            frame_bgr, a, (size, size), dst=pixels[i], flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0),
         )  # fmt: skip
-        np.multiply(crop[:, :, ::-1], np.float32(1.0 / 255.0), out=crops[i])  # BGR → RGB
+        cv2.cvtColor(pixels[i], cv2.COLOR_BGR2RGB, dst=pixels[i])
+    # One contiguous scaling pass (a reversed-channel view costs 5× as much).
+    crops = np.multiply(pixels, np.float32(1.0 / 255.0), dtype=np.float32)
     return crops, affines
 
 
