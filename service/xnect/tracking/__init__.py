@@ -8,6 +8,6 @@ Public API:
   ``skeleton_json()`` (served by ``xnect skeleton``).
 - ``fitting``: ``FitProblem``, ``FitWeights``, ``fit``, ``initialise``.
 - ``one_euro.OneEuroFilter``; ``identity`` (histograms, distances, Hungarian ``assign``).
-- ``bvh.write_bvh(frames, fps, out_dir)``, ``bvh.read_bvh``; ``wire.tracked_to_wire``.
+- ``bvh.write_bvh(frames, fps, out_dir)``, ``bvh.read_bvh``; ``wire.people_to_wire``.
 - ``xnect bench stage3`` lives in ``bench/xnect_bench/stage3.py`` (beside the library).
 """

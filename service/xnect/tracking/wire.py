@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -12,29 +14,52 @@ from xnect.wire import FloorResult, PersonResult, rounded
 
 
 def tracked_to_wire(person: TrackedPerson) -> PersonResult:
+    """One tracked person as ``people_to_wire`` gives it."""
+    return people_to_wire([person])[0]
+
+
+def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
     """All fields filled: id, score, joints_2d (px, 2 decimals), confidence, joints_3d (metres,
     camera frame, absolute: root_relative False, 5 decimals = 0.01 mm), rotations (unit
     quaternions x, y, z, w), root_position, dofs (θ, see /v1/skeleton), tracking_state, and
-    the world frame's joints, root position and rotation, root state and spread."""
-    q = np.asarray(person.rotations, np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return PersonResult(
-        id=int(person.id),
-        score=round(float(person.score), 4),
-        joints_2d=rounded(person.joints_2d, 2),
-        confidence=rounded(np.ravel(person.confidence), 4),
-        joints_3d=rounded(person.joints_3d, 5),
-        root_relative=False,
-        rotations=rounded(q, 6),
-        root_position=rounded(np.ravel(person.root_position), 5),
-        dofs=rounded(np.ravel(person.dofs), 6),
-        tracking_state=[int(v) for v in person.tracking_state],
-        world_joints_3d=rounded(person.world_joints, 5),
-        world_root_position=rounded(person.world_root_position, 5),
-        world_root_rotation=rounded(person.world_root_rotation, 6),
-        root_state=int(person.root_state),
-        root_sd_m=round(float(person.root_sd), 4),
-    )
+    the world frame's joints, root position and rotation, root state and spread.
+
+    Each field of every person is stacked and rounded in one call (a frame's people cost
+    little more than one)."""
+    if not people:
+        return []
+
+    def field(name: str, nd: int) -> list[Any]:
+        return rounded(np.stack([getattr(p, name) for p in people]), nd)
+
+    q = np.stack([p.rotations for p in people]).astype(np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    rot = rounded(q, 6)
+    j2d, j3d, world = field("joints_2d", 2), field("joints_3d", 5), field("world_joints", 5)
+    conf, dofs = field("confidence", 4), field("dofs", 6)
+    root, w_root = field("root_position", 5), field("world_root_position", 5)
+    w_rot = field("world_root_rotation", 6)
+    state = np.stack([p.tracking_state for p in people]).astype(int).tolist()
+    return [
+        PersonResult(
+            id=int(p.id),
+            score=round(float(p.score), 4),
+            joints_2d=j2d[i],
+            confidence=conf[i],
+            joints_3d=j3d[i],
+            root_relative=False,
+            rotations=rot[i],
+            root_position=root[i],
+            dofs=dofs[i],
+            tracking_state=state[i],
+            world_joints_3d=world[i],
+            world_root_position=w_root[i],
+            world_root_rotation=w_rot[i],
+            root_state=int(p.root_state),
+            root_sd_m=round(float(p.root_sd), 4),
+        )
+        for i, p in enumerate(people)
+    ]
 
 
 def floor_to_wire(floor: Floor) -> FloorResult:

@@ -119,9 +119,9 @@ class Stage3Tracker:
         from xnect.tracking.camera import Camera
         from xnect.tracking.camera import GroundPlane as Ground
         from xnect.tracking.tracker import Tracker, TrackerOptions
-        from xnect.tracking.wire import floor_to_wire, tracked_to_wire
+        from xnect.tracking.wire import floor_to_wire, people_to_wire
 
-        self._to_wire = tracked_to_wire
+        self._to_wire = people_to_wire
         self._floor_to_wire = floor_to_wire
         floor = (
             None
@@ -137,7 +137,7 @@ class Stage3Tracker:
         self, frame_bgr: np.ndarray, poses: FramePoses, timestamp_us: int
     ) -> tuple[list[PersonResult], list[Any]]:
         tracked = list(self._tracker.update(frame_bgr, poses, timestamp_us))
-        people = [self._to_wire(p) for p in tracked]
+        people = self._to_wire(tracked)
         if self.max_people is not None and len(people) > self.max_people:
             keep = sorted(range(len(people)), key=lambda i: -people[i].score)[: self.max_people]
             keep.sort()
