@@ -32,6 +32,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from xnect_models.cache import atomic_path
+
 _CHUNK = 1 << 20
 _SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 # Defaults for the clients' retry behaviour, used only where the environment sets none, so an
@@ -390,9 +392,7 @@ def extract_files(
         got = hashlib.sha256(data).hexdigest()
         if got != spec.files[p]:
             raise ChecksumError(f"{spec.label}: {p} has sha256 {got}, expected {spec.files[p]}")
-        out[p].parent.mkdir(parents=True, exist_ok=True)
-        tmp = out[p].with_name(f".{out[p].name}.{os.getpid()}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, out[p])
+        with atomic_path(out[p]) as tmp:
+            tmp.write_bytes(data)
         log(f"{spec.label}: extracted {p} (sha256 ok)")
     return out

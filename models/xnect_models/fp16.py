@@ -15,12 +15,12 @@ landmarks within 0.06 px of the 256 px crop and 0.03 cm (world); MoveNet keypoin
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import onnx
+
+from xnect_models.cache import atomic_path
 
 log = logging.getLogger("xnect_models.fp16")
 
@@ -68,15 +68,8 @@ def convert_fp16(src: Path, dst: Path) -> Path:
         onnx.checker.check_model(converted, full_check=True)
     except Exception as exc:  # onnx raises several types; all mean "not a valid model"
         raise ValueError(f"{src.name}: float16 conversion gives an invalid graph: {exc}") from exc
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=dst.stem, suffix=".partial", dir=dst.parent)
-    os.close(fd)
-    try:
-        onnx.save(converted, tmp)
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(dst) as tmp:
+        onnx.save(converted, str(tmp))
     return dst
 
 

@@ -7,15 +7,16 @@ from pathlib import Path
 
 import httpx
 import pytest
-from _server import ServerProcess, jpeg, video_frames
+from _server import jpeg
+from _support.server import LiveServer, video_frames
 
 
 @pytest.fixture(scope="session")
 def server(
     tmp_path_factory: pytest.TempPathFactory, model_cache: Path | None
-) -> Iterator[ServerProcess]:
+) -> Iterator[LiveServer]:
     """The shared worker of the API tests (real default models)."""
-    srv = ServerProcess(
+    srv = LiveServer(
         tmp_path_factory.mktemp("worker"),
         "--session-idle-s",
         "60",
@@ -30,7 +31,7 @@ def server(
 
 
 @pytest.fixture()
-def http(server: ServerProcess) -> Iterator[httpx.Client]:
+def http(server: LiveServer) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=server.url, timeout=60.0) as c:
         yield c
 

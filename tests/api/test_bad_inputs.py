@@ -13,7 +13,8 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from _server import ServerProcess, create_session, jpeg
+from _server import create_session, jpeg
+from _support.server import LiveServer
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -247,7 +248,7 @@ CLIP_CASES: list[tuple[str, bytes, str, int, str]] = [
     ("case", "body", "ctype", "status", "words"), CLIP_CASES, ids=[c[0] for c in CLIP_CASES]
 )
 def test_clip_upload_bad_input(
-    http: httpx.Client, server: ServerProcess, vtest_jpegs: list[bytes], case: str, body: bytes,
+    http: httpx.Client, server: LiveServer, vtest_jpegs: list[bytes], case: str, body: bytes,
     ctype: str, status: int, words: str,
 ) -> None:  # fmt: skip
     if case == "a JPEG still":

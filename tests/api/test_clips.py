@@ -12,7 +12,8 @@ from typing import Any
 
 import httpx
 import pytest
-from _server import ServerProcess, video_frames, write_clip
+from _server import write_clip
+from _support.server import LiveServer, video_frames
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +61,7 @@ def check_bvh(files: dict[str, str], ids: set[int]) -> None:
 
 
 def test_clip_upload_progress_results_and_delete(
-    http: httpx.Client, server: ServerProcess, clip_frames: list[Any], tmp_path: Path
+    http: httpx.Client, server: LiveServer, clip_frames: list[Any], tmp_path: Path
 ) -> None:
     path = write_clip(tmp_path / "walk.avi", clip_frames[:30])
     clip = upload(http, path, ground_plane="6,25")  # the floor given: it wins
@@ -112,7 +113,7 @@ def test_kill9_during_a_clip_job_then_restart_completes_it(
     data = tmp_path / "worker"
     short = write_clip(tmp_path / "short.avi", clip_frames[:5])
     long = write_clip(tmp_path / "long.avi", clip_frames)
-    srv = ServerProcess(data).start()
+    srv = LiveServer(data).start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as http:
             first = upload(http, short)
@@ -131,7 +132,7 @@ def test_kill9_during_a_clip_job_then_restart_completes_it(
     assert not (folder / "result.jsonl").exists(), "killed mid-job: no final result may exist"
     assert not (folder / "result_bvh.zip").exists()
 
-    srv2 = ServerProcess(data).start()
+    srv2 = LiveServer(data).start()
     try:
         with httpx.Client(base_url=srv2.url, timeout=60) as http:
             # The finished clip is still served, byte for byte.

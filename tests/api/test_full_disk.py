@@ -13,7 +13,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from _server import ServerProcess, create_session, jpeg
+from _server import create_session, jpeg
+from _support.server import LiveServer
 
 
 @pytest.fixture
@@ -35,7 +36,7 @@ def tiny_disk(tmp_path: Path) -> Iterator[Path]:
 def test_a_disk_that_fills_during_an_upload_is_a_507_and_the_worker_goes_on(
     tiny_disk: Path, tmp_path: Path
 ) -> None:
-    srv = ServerProcess(tiny_disk / "data").start()
+    srv = LiveServer(tiny_disk / "data").start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as http:
             body = np.random.default_rng(0).integers(0, 255, 4 * 1024 * 1024, np.uint8)

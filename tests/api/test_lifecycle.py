@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 
 import httpx
-from _server import ServerProcess, create_session, video_frames, write_clip
+from _server import create_session, write_clip
+from _support.server import LiveServer, video_frames
 
 
 def test_expiry_clip_yield_and_graceful_shutdown(
@@ -18,7 +19,7 @@ def test_expiry_clip_yield_and_graceful_shutdown(
 ) -> None:
     data = tmp_path / "worker"
     clip_path = write_clip(tmp_path / "c.avi", video_frames(vtest_avi, 40, start=540))
-    srv = ServerProcess(data, "--session-idle-s", "1").start()
+    srv = LiveServer(data, "--session-idle-s", "1").start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as http:
             idle = create_session(http)
@@ -84,11 +85,11 @@ def test_sessions_of_clients_killed_after_a_frame_expire(
     import subprocess
     import sys
 
-    from _server import REPO
+    from _support.server import REPO
 
     jpg = tmp_path / "f.jpg"
     jpg.write_bytes(vtest_jpegs[0])
-    srv = ServerProcess(tmp_path / "worker", "--session-idle-s", "2", "--max-sessions", "3").start()
+    srv = LiveServer(tmp_path / "worker", "--session-idle-s", "2", "--max-sessions", "3").start()
     try:
         env = {"PYTHONPATH": str(REPO / "client"), "PATH": "/usr/bin:/bin"}
         procs, ids = [], []

@@ -12,7 +12,8 @@ from pathlib import Path
 import httpx
 import msgpack
 import pytest
-from _server import REPO, ServerProcess, free_port
+from _support.net import free_port
+from _support.server import REPO, LiveServer
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -22,8 +23,8 @@ KEY = "test-key-0123456789abcdef"
 @pytest.fixture(scope="module")
 def guarded(
     tmp_path_factory: pytest.TempPathFactory, model_cache: Path | None
-) -> Iterator[ServerProcess]:
-    srv = ServerProcess(
+) -> Iterator[LiveServer]:
+    srv = LiveServer(
         tmp_path_factory.mktemp("guarded"), "--api-key", KEY, "--max-sessions", "2",
         "--max-frame-bytes", "400000", "--max-clip-bytes", "200000",
     )  # fmt: skip
@@ -55,7 +56,7 @@ def test_non_loopback_host_needs_an_api_key(args: tuple[str, ...], words: str) -
     assert words in done.stderr
 
 
-def test_api_key_required(guarded: ServerProcess, vtest_jpegs: list[bytes]) -> None:
+def test_api_key_required(guarded: LiveServer, vtest_jpegs: list[bytes]) -> None:
     with httpx.Client(base_url=guarded.url, timeout=60) as anon:
         guarded_routes = [("GET", "/v1/sessions"), ("POST", "/v1/sessions"), ("GET", "/v1/clips"),
                           ("GET", "/v1/skeleton"), ("GET", "/v1/status")]  # fmt: skip
@@ -92,7 +93,7 @@ def test_api_key_required(guarded: ServerProcess, vtest_jpegs: list[bytes]) -> N
         http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})
 
 
-def test_session_and_clip_limits(guarded: ServerProcess) -> None:
+def test_session_and_clip_limits(guarded: LiveServer) -> None:
     auth = {"Authorization": f"Bearer {KEY}"}
     with httpx.Client(base_url=guarded.url, timeout=60, headers=auth) as http:
         body = {"camera": {"width": 640, "height": 480}}
@@ -120,7 +121,7 @@ def test_session_and_clip_limits(guarded: ServerProcess) -> None:
 
 
 def test_probes_and_the_bus_name_no_session_without_a_key(
-    guarded: ServerProcess, vtest_jpegs: list[bytes]
+    guarded: LiveServer, vtest_jpegs: list[bytes]
 ) -> None:
     """With API keys on: /metrics without a key and the zenoh status queryable give counts,
     not session ids; with the key /metrics has the per-session series. A non-ASCII key is a

@@ -13,7 +13,8 @@ from typing import Any
 
 import httpx
 import msgpack
-from _server import ServerProcess, create_session
+from _server import create_session
+from _support.server import LiveServer
 from websockets.sync.client import connect
 
 SUBSCRIBER = textwrap.dedent(
@@ -48,7 +49,7 @@ def send_frame(ws: Any, seq: int, image: bytes) -> None:
 
 
 def test_ws_stream_of_a_real_video_has_stable_ids_and_zenoh_sees_the_same_results(
-    server: ServerProcess, http: httpx.Client, vtest_jpegs: list[bytes]
+    server: LiveServer, http: httpx.Client, vtest_jpegs: list[bytes]
 ) -> None:
     session = create_session(http)
     frames = vtest_jpegs[:20]

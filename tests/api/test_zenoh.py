@@ -11,12 +11,13 @@ import httpx
 import msgpack
 import pytest
 import zenoh
-from _server import ServerProcess, create_session
+from _server import create_session
+from _support.server import LiveServer
 from xnect.bus.zenoh_bus import make_config
 
 
 @pytest.fixture()
-def bus(server: ServerProcess) -> Iterator[zenoh.Session]:
+def bus(server: LiveServer) -> Iterator[zenoh.Session]:
     with zenoh.open(make_config(connect=[server.zenoh])) as session:
         time.sleep(0.5)
         yield session
@@ -109,7 +110,7 @@ def test_with_a_users_file_only_logged_in_clients_read_the_bus(
 
     users = tmp_path / "zenoh_users.txt"
     users.write_text("viewer:correct-horse-battery\n")
-    srv = ServerProcess(tmp_path / "worker", "--zenoh-users-file", str(users)).start()
+    srv = LiveServer(tmp_path / "worker", "--zenoh-users-file", str(users)).start()
     try:
         for login in (None, ("viewer", "nope")):
             with pytest.raises(zenoh.ZError, match="Unable to connect"):

@@ -2,4 +2,4 @@
 
 from __future__ import annotations
 
-from live_server import server  # noqa: F401  (the module-scoped real server)
+from _support.server import server  # noqa: F401  (the module-scoped real server)

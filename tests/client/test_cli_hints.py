@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from live_server import free_port
+from _support.net import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -56,7 +56,7 @@ def test_vmc_without_zenoh_says_to_use_the_token(server: Any) -> None:
 def test_people_lists_the_ids_a_user_can_pick(server: Any, vtest_avi: Path) -> None:
     import time
 
-    from live_server import video_frames
+    from _support.server import video_frames
     from xnect_client import Client
 
     frames = video_frames(vtest_avi, 6)

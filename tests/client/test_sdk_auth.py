@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import httpx
 import pytest
-from live_server import LiveServer
+from _support.server import LiveServer
 from xnect_client import AuthError, Client
 
 KEY = "k3y-for-the-client-tests-0123456789"
@@ -20,7 +20,7 @@ def keyed_server(
     tmp_path_factory: pytest.TempPathFactory, model_cache: Path | None
 ) -> Iterator[LiveServer]:
     folder = tmp_path_factory.mktemp("keyed")
-    srv = LiveServer(folder / "data", folder / "server.log", {"XNECT_API_KEYS": KEY})
+    srv = LiveServer(folder / "data", env={"XNECT_API_KEYS": KEY})
     srv.start()
     yield srv
     srv.stop()

@@ -12,7 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from live_server import LiveServer, free_port, video_frames
+from _support.net import free_port
+from _support.server import LiveServer, video_frames
 from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import BlockingOSCUDPServer
 from unity_fk import BONE_JOINT, UNITY_PARENT, unity_fk

@@ -1,9 +1,5 @@
-"""The viewer tests share the client tests' real server helper."""
+"""A real server for the viewer tests (module-scoped: one per test file)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "client"))
-from live_server import server  # noqa: F401  (the module-scoped real server)
+from _support.server import server  # noqa: F401  (the module-scoped real server)

@@ -12,7 +12,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from live_server import LiveServer, video_frames
+from _support.server import LiveServer, video_frames
 from xnect_client import Client
 
 CHROMIUM = Path("/usr/bin/chromium")
