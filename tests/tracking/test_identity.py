@@ -163,3 +163,19 @@ def test_missing_values_in_the_input_are_tolerated() -> None:
         for p in out:
             assert np.all(np.isfinite(p.joints_3d)) and np.all(np.isfinite(p.dofs))
         assert np.all(out[0].tracking_state[5:9] <= 1)
+
+
+def test_compiled_hue_saturation_is_opencvs_exactly() -> None:
+    """At one bin per hue and saturation value the compiled counts equal OpenCV's HSV
+    conversion pixel for pixel (grey, black, white and saturated pixels included)."""
+    from xnect.tracking.kernels import HDIV, SDIV, hs_counts
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    img[:5, :5], img[5:10, :5], img[10:15, :5] = 0, 255, (10, 10, 200)
+    img[15:20, :5] = 77  # grey: diff 0
+    box = np.array([[0, 0, 120, 90]], np.int64)
+    ours = hs_counts(img, box, np.array([1]), 180, 256, SDIV, HDIV)[0]
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    ref = cv2.calcHist([hsv], [0, 1], None, [180, 256], [0, 180, 0, 256])
+    np.testing.assert_array_equal(ours, ref)

@@ -20,11 +20,11 @@ import functools
 import warnings
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from xnect.skeleton import JOINT_NAMES
+from xnect.tracking.kernels import HDIV, SDIV, hs_counts
 
 HIST_BINS = (30, 30)
 TORSO_JOINTS = np.array(
@@ -94,25 +94,16 @@ def appearance_histograms(
     histogram (a Parzen estimate: small torsos have few pixels per bin; 0 disables).
     max_pixels: larger boxes are subsampled on a regular grid to about this many pixels.
 
-    All boxes' pixels go through one ``cv2.cvtColor`` call and one ``np.bincount``."""
+    The counts come from one compiled pass over every box (``kernels.hs_counts``: hue and
+    saturation exactly as OpenCV's)."""
     p = boxes.shape[0]
     nh, ns = HIST_BINS
-    crops, owners = [], []
-    for i, (x0, y0, x1, y1) in enumerate(boxes):
-        if x1 - x0 < 2 or y1 - y0 < 2:
-            continue
-        step = max(1, int(np.ceil(np.sqrt((x1 - x0) * (y1 - y0) / max_pixels))))
-        crop = frame_bgr[y0:y1:step, x0:x1:step].reshape(-1, 3)
-        crops.append(crop)
-        owners.append(np.full(crop.shape[0], i))
-    out = np.zeros((p, nh * ns))
-    if crops:
-        pix = np.ascontiguousarray(np.concatenate(crops)[:, None, :])
-        hsv = cv2.cvtColor(pix, cv2.COLOR_BGR2HSV)[:, 0].astype(np.int64)
-        bins = (hsv[:, 0] * nh) // 180 * ns + (hsv[:, 1] * ns) // 256
-        counts = np.bincount(np.concatenate(owners) * (nh * ns) + bins, minlength=p * nh * ns)
-        out = counts.reshape(p, nh * ns).astype(np.float64)
-    h = out.reshape(p, nh, ns)
+    b = np.asarray(boxes, np.int64).reshape(p, 4)
+    b = np.clip(b, 0, [frame_bgr.shape[1], frame_bgr.shape[0]] * 2)  # inside the frame
+    bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+    b = np.where(((bw < 2) | (bh < 2))[:, None], 0, b)  # too small: no pixels, no appearance
+    steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / max_pixels))).astype(np.int64)
+    h = hs_counts(frame_bgr, b, steps, nh, ns, SDIV, HDIV)
     if p == 0:
         return h.astype(np.float32)
     if smooth_bins > 0:

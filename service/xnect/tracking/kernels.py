@@ -440,3 +440,80 @@ def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> None:
         for q in range(i + 1, k):
             s -= a[q, i] * b[q]
         b[i] = s / a[i, i]
+
+
+# --------------------------------------------------------------------------- appearance
+
+_HSV_SHIFT = 12
+
+
+def _hsv_tables() -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's 8-bit BGR → HSV division tables (``color_hsv``): saturation 255 / v and hue
+    180 / (6 · diff), in fixed point (12 bits), rounded as ``saturate_cast<int>``."""
+    i = np.arange(256, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        sdiv = np.where(i > 0, np.round((255 << _HSV_SHIFT) / i), 0)
+        hdiv = np.where(i > 0, np.round((180 << _HSV_SHIFT) / (6.0 * i)), 0)
+    return sdiv.astype(np.int64), hdiv.astype(np.int64)
+
+
+SDIV, HDIV = _hsv_tables()
+
+
+@nb.njit(cache=True)
+def hs_counts(
+    frame: np.ndarray,
+    boxes: np.ndarray,
+    steps: np.ndarray,
+    bins_h: int,
+    bins_s: int,
+    sdiv: np.ndarray,
+    hdiv: np.ndarray,
+) -> np.ndarray:
+    """Hue/saturation counts (P, bins_h, bins_s) of the pixels of each box (P, 4) int x0, y0,
+    x1, y1 of a BGR uint8 frame (H, W, 3), every steps[p]-th row and column; hue and
+    saturation exactly as ``cv2.cvtColor(…, COLOR_BGR2HSV)`` (hue 0–179, saturation 0–255),
+    binned as ``cv2.calcHist`` with ranges [0, 180) × [0, 256)."""
+    p = boxes.shape[0]
+    out = np.zeros((p, bins_h, bins_s))
+    half = 1 << (_HSV_SHIFT - 1)
+    for k in range(p):
+        x0, y0, x1, y1, st = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3], steps[k]
+        for y in range(y0, y1, st):
+            for x in range(x0, x1, st):
+                b = np.int64(frame[y, x, 0])
+                g = np.int64(frame[y, x, 1])
+                r = np.int64(frame[y, x, 2])
+                v = max(b, max(g, r))
+                diff = v - min(b, min(g, r))
+                s = (diff * sdiv[v] + half) >> _HSV_SHIFT
+                if v == r:
+                    h = g - b
+                elif v == g:
+                    h = b - r + 2 * diff
+                else:
+                    h = r - g + 4 * diff
+                h = (h * hdiv[diff] + half) >> _HSV_SHIFT
+                if h < 0:
+                    h += 180
+                out[k, (h * bins_h) // 180, (s * bins_s) // 256] += 1.0
+    return out
+
+
+@nb.njit(cache=True)
+def zxy_quaternions(angles: np.ndarray) -> np.ndarray:
+    """Euler angles (N, 3) [x, y, z] radians → unit quaternions (N, 4) x, y, z, w of
+    q_z(z) ⊗ q_x(x) ⊗ q_y(y) (the rotation Rz @ Rx @ Ry), with w ≥ 0."""
+    n = angles.shape[0]
+    out = np.empty((n, 4))
+    for i in range(n):
+        cx, sx = math.cos(0.5 * angles[i, 0]), math.sin(0.5 * angles[i, 0])
+        cy, sy = math.cos(0.5 * angles[i, 1]), math.sin(0.5 * angles[i, 1])
+        cz, sz = math.cos(0.5 * angles[i, 2]), math.sin(0.5 * angles[i, 2])
+        x = cz * sx * cy - sz * cx * sy
+        y = cz * cx * sy + sz * sx * cy
+        z = cz * sx * sy + sz * cx * cy
+        w = cz * cx * cy - sz * sx * sy
+        sign = -1.0 if w < 0 else 1.0
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = sign * x, sign * y, sign * z, sign * w
+    return out

@@ -236,13 +236,9 @@ class Pose:
     def quaternions(self) -> np.ndarray:
         """(P, J, 4) parent-relative unit quaternions x, y, z, w (w ≥ 0), from the Euler
         angles in closed form: q = q_z(z) ⊗ q_x(x) ⊗ q_y(y)."""
-        half = 0.5 * self.angles
-        c, s = np.cos(half), np.sin(half)
-        zero = np.zeros_like(c[..., 0])
-        qz = np.stack([zero, zero, s[..., 2], c[..., 2]], axis=-1)
-        qx = np.stack([s[..., 0], zero, zero, c[..., 0]], axis=-1)
-        qy = np.stack([zero, s[..., 1], zero, c[..., 1]], axis=-1)
-        return canonical_quaternions(quaternion_product(quaternion_product(qz, qx), qy))
+        a = self.angles
+        q = kernels.zxy_quaternions(a.reshape(-1, 3).astype(np.float64))
+        return q.reshape(*a.shape[:-1], 4)
 
 
 def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
