@@ -17,7 +17,9 @@ screen).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
@@ -303,6 +305,16 @@ class LandmarkBatch:
     def __len__(self) -> int:
         return int(self.pose_flag.shape[0])
 
+    @classmethod
+    def cat(cls, parts: Sequence[LandmarkBatch]) -> LandmarkBatch:
+        """The people of several batches, in order, as one batch."""
+        return cls(**{f.name: np.concatenate([getattr(b, f.name) for b in parts])
+                      for f in fields(cls)})  # fmt: skip
+
+    def take(self, index: np.ndarray) -> LandmarkBatch:
+        """The people at ``index`` (K,) int, in that order."""
+        return LandmarkBatch(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
 
 def decode_landmarks(
     ld_3d: np.ndarray, world_3d: np.ndarray, pose_flag: np.ndarray, affines: np.ndarray
@@ -361,28 +373,49 @@ class BlazePoseLandmarker:
 
     LD_3D, POSE_FLAG, WORLD_3D = "Identity", "Identity_1", "Identity_4"
 
-    def __init__(self, session: ort.InferenceSession, chunk: int = 16) -> None:
+    def __init__(
+        self,
+        session: ort.InferenceSession,
+        chunk: int = 16,
+        lane_session: ort.InferenceSession | None = None,
+        lanes: int = 1,
+    ) -> None:
         """chunk: crops per ONNX call at most; the runtime's memory arena keeps the peak of
         the largest batch it ever ran, so an unbounded batch (8 frames of a crowd) would
-        hold hundreds of MB for good (a larger batch gains nothing on a CPU)."""
+        hold hundreds of MB for good (a larger batch gains nothing on a CPU).
+
+        lanes, lane_session: a batch of two or more crops is split into ``lanes`` parts run
+        at the same time on ``lane_session`` (the same model with one intra-op thread per
+        lane; ONNX Runtime runs one session from several threads). On a CPU this beats one
+        call spread over the cores: BlazePose's small convolutions parallelise poorly inside
+        a call (2 cores: 2 crops 11 → 8 ms, 6 crops 29 → 25 ms). A single crop runs on
+        ``session``."""
         if chunk < 1:
             raise ValueError(f"chunk: expected ≥ 1, got {chunk}")
+        if lanes < 1 or (lanes > 1 and lane_session is None):
+            raise ValueError(f"lanes: expected 1, or ≥ 2 with a lane_session; got {lanes}")
         self.chunk = chunk
-        inputs = session.get_inputs()
-        outputs = {o.name for o in session.get_outputs()}
-        missing = {self.LD_3D, self.POSE_FLAG, self.WORLD_3D} - outputs
-        if len(inputs) != 1 or missing:
-            raise ValueError(
-                f"session: expected 1 input and outputs {self.LD_3D}, {self.POSE_FLAG}, "
-                f"{self.WORLD_3D}; got inputs {[i.name for i in inputs]}, outputs {outputs}"
-            )
+        for s in (session, lane_session):
+            if s is None:
+                continue
+            inputs = s.get_inputs()
+            outputs = {o.name for o in s.get_outputs()}
+            missing = {self.LD_3D, self.POSE_FLAG, self.WORLD_3D} - outputs
+            if len(inputs) != 1 or missing:
+                raise ValueError(
+                    f"session: expected 1 input and outputs {self.LD_3D}, {self.POSE_FLAG}, "
+                    f"{self.WORLD_3D}; got inputs {[i.name for i in inputs]}, outputs {outputs}"
+                )
         self.session = session
-        self.input_name = inputs[0].name
+        self.input_name = session.get_inputs()[0].name
+        self.lane_session = lane_session
+        self.lanes = lanes
+        self._pool = ThreadPoolExecutor(lanes, "landmarks") if lanes > 1 else None
 
     def run(self, crops: np.ndarray, affines: np.ndarray) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.
 
-        One ONNX call per ``chunk`` crops (none for P = 0).
+        One ONNX call per ``chunk`` crops (none for P = 0), the batch split over the lanes.
         """
         _check("crops", crops, (None, CROP_SIZE, CROP_SIZE, 3))
         _check("affines", affines, (crops.shape[0], 2, 3))
@@ -394,13 +427,25 @@ class BlazePoseLandmarker:
                 np.zeros((0, 1)),
                 np.zeros((0, 2, 3)),
             )
-        outs = [
-            self.session.run(
-                [self.LD_3D, self.POSE_FLAG, self.WORLD_3D],
-                {self.input_name: np.ascontiguousarray(crops[i : i + self.chunk], np.float32)},
-            )
-            for i in range(0, p, self.chunk)
-        ]
+        names = [self.LD_3D, self.POSE_FLAG, self.WORLD_3D]
+
+        def call(session: ort.InferenceSession, part: np.ndarray) -> list[np.ndarray]:
+            runs = [
+                session.run(
+                    names,
+                    {self.input_name: np.ascontiguousarray(part[i : i + self.chunk], np.float32)},
+                )
+                for i in range(0, len(part), self.chunk)
+            ]
+            return [np.concatenate([r[k] for r in runs]) for k in range(3)]
+
+        if self._pool is None or p == 1:
+            outs = [call(self.session, crops)]
+        else:
+            lane = self.lane_session
+            assert lane is not None
+            parts = np.array_split(crops, min(self.lanes, p))
+            outs = list(self._pool.map(lambda part: call(lane, part), parts))
         ld, flag, world = (np.concatenate([o[k] for o in outs]) for k in range(3))
         return decode_landmarks(ld, world, flag, affines)
 

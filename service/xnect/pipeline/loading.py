@@ -56,7 +56,12 @@ def load_default_estimator(
 
     from xnect.pipeline.blazepose import BlazePoseLandmarker
     from xnect.pipeline.movenet import MoveNetMultiPose
-    from xnect.pipeline.perframe import DefaultEstimator, EstimatorOptions, make_session
+    from xnect.pipeline.perframe import (
+        DefaultEstimator,
+        EstimatorOptions,
+        landmark_lanes,
+        make_session,
+    )
     from xnect.pipeline.proposals import PersonProposer
 
     opts = options or EstimatorOptions()
@@ -67,6 +72,9 @@ def load_default_estimator(
 
         paths = {name: ensure_fp16(path) for name, path in paths.items()}
     detector = MoveNetMultiPose(make_session(paths["movenet_multipose"], opts))
-    landmarks = make_session(paths[f"blazepose_{opts.landmarks}"], opts, fixed_shapes=True)
-    landmarker = BlazePoseLandmarker(landmarks)  # ≤ 16 crops a call: ≤ 16 input shapes
+    path = paths[f"blazepose_{opts.landmarks}"]
+    landmarks = make_session(path, opts, fixed_shapes=True)  # ≤ 16 crops a call: few shapes
+    lanes, per_lane = landmark_lanes(opts, landmarks)
+    lane = make_session(path, opts, fixed_shapes=True, threads=per_lane) if lanes > 1 else None
+    landmarker = BlazePoseLandmarker(landmarks, lane_session=lane, lanes=lanes)
     return DefaultEstimator(PersonProposer(detector, opts.proposals), landmarker, opts)

@@ -11,7 +11,10 @@
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
@@ -28,7 +31,9 @@ from xnect.pipeline.accel import (
     session_options,
 )
 from xnect.pipeline.blazepose import (
+    CROP_SIZE,
     BlazePoseLandmarker,
+    LandmarkBatch,
     Rois,
     crop_rois,
     landmarks_to_skeleton,
@@ -50,7 +55,9 @@ class EstimatorOptions:
     (a bound on the work, not on what the proposals can find); same_person: two regions
     closer than this fraction of their size are one person; threads: ONNX Runtime intra-op
     threads (0 = runtime default); providers: ONNX Runtime execution providers in order of
-    preference."""
+    preference; landmark_lanes: on a CPU, batches of crops are split over this many
+    concurrent landmark calls (0: two where there are at least two cores; 1: one call, see
+    ``BlazePoseLandmarker``)."""
 
     landmarks: str = "full"
     proposals: ProposalOptions = field(default_factory=ProposalOptions)
@@ -60,23 +67,27 @@ class EstimatorOptions:
     threads: int = 0
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     precision: str = "fp32"  # or "fp16": models converted to float16 (I/O stays float32)
+    landmark_lanes: int = 0
 
     def __post_init__(self) -> None:
         if self.landmarks not in LANDMARK_VARIANTS:
             raise ValueError(
                 f"landmarks: expected one of {LANDMARK_VARIANTS}, got {self.landmarks!r}"
             )
+        if self.landmark_lanes < 0:
+            raise ValueError(f"landmark_lanes: expected ≥ 0, got {self.landmark_lanes}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
 
 def make_session(
-    path: Path, options: EstimatorOptions, fixed_shapes: bool = False
+    path: Path, options: EstimatorOptions, fixed_shapes: bool = False, threads: int | None = None
 ) -> ort.InferenceSession:
     """A session on the first available provider of ``options.providers`` (CPU fallback is
     logged), without spin-waiting threads; on a GPU its ``run`` goes through an I/O binding.
-    fixed_shapes: the model sees few input shapes (memory patterns on, see ``accel``)."""
-    so = session_options(options.threads, mem_pattern=fixed_shapes)
+    fixed_shapes: the model sees few input shapes (memory patterns on, see ``accel``);
+    threads: intra-op threads (default ``options.threads``)."""
+    so = session_options(options.threads if threads is None else threads, mem_pattern=fixed_shapes)
     providers = select_providers(options.providers)
     opts = provider_options(providers, path.parent, fp16=options.precision == "fp16")
     session = ort.InferenceSession(
@@ -86,7 +97,13 @@ def make_session(
 
 
 class DefaultEstimator:
-    """Person proposals → BlazePose regions → batched BlazePose landmarks → skeleton."""
+    """Person proposals → BlazePose regions → batched BlazePose landmarks → skeleton.
+
+    The proposal stage of a frame runs on a thread of its own while the landmark model
+    follows the people already known (the priors' regions do not depend on it); only the
+    people it adds are landmarked after it. On a CPU the two overlap well (MoveNet's many
+    small operations leave cores idle): 6 people with a glance 55 → 38 ms, 1 person 16 → 13
+    ms on 2 cores."""
 
     def __init__(
         self,
@@ -97,6 +114,7 @@ class DefaultEstimator:
         self.proposer = proposer
         self.landmarker = landmarker
         self.options = options
+        self._proposals = ThreadPoolExecutor(1, "proposals")
 
     def estimate(
         self,
@@ -112,6 +130,10 @@ class DefaultEstimator:
         frame (or that this frame's plan does not look for) stays found while BlazePose still
         sees a person there; proposals that coincide with a prior region are merged into it.
         plans: per frame, which proposal passes run (default: all, as for a photo).
+
+        timings: "stage1_detect" is the proposal stage's own time (it runs beside the
+        landmarks of the known people), "stage1_wait" what the landmarks then still waited
+        for it.
         """
         for i, f in enumerate(frames):
             if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
@@ -122,30 +144,44 @@ class DefaultEstimator:
             raise ValueError(f"priors: expected {len(frames)} entries, got {len(priors)}")
         if plans is not None and len(plans) != len(frames):
             raise ValueError(f"plans: expected {len(frames)} entries, got {len(plans)}")
+        plans_ = list(plans or [FULL] * len(frames))
+        priors_ = list(priors or [None] * len(frames))
         t = StageClock(timings)
-        people = [
-            self.proposer.propose(f, plan, prior) if plan.looks else MoveNetPeople.empty()
-            for f, plan, prior in zip(
-                frames, plans or [FULL] * len(frames), priors or [None] * len(frames), strict=True
-            )
+        proposed = self._proposals.submit(self._propose, frames, plans_, priors_)
+        # The known people (each frame's prior regions, which merge_regions puts first).
+        known = [
+            _as_rois((np.zeros((0, 4)) if p is None else np.asarray(p))[: self.options.max_people])
+            for p in priors_
         ]
-        t.lap("stage1_detect")
-        rois, scores = [], []
+        known_batch = self._landmarks(frames, known)
+        t.lap("stage2_landmarks")
+        people, detect_ms = proposed.result()
+        t.lap("stage1_wait")
+        if timings is not None:
+            timings.add("stage1_detect", detect_ms)
+        rois, scores, fresh = [], [], []
         for i, (p, f) in enumerate(zip(people, frames, strict=True)):
             detected = rois_from_keypoints(p.keypoints, p.scores, f.shape[1], f.shape[0])
-            prior = None if priors is None else priors[i]
-            r, s = merge_regions(detected, p.person_scores, prior, self.options)
+            r, s = merge_regions(detected, p.person_scores, priors_[i], self.options)
             rois.append(r)
             scores.append(s)
-        crops = [crop_rois(f, r) for f, r in zip(frames, rois, strict=True)]
+            q = len(known[i])
+            fresh.append(_as_rois(_stack(r)[q:]))
         t.lap("crops")
+        fresh_batch = self._landmarks(frames, fresh)
+        t.lap("stage2_landmarks")
         counts = [len(r) for r in rois]
         if sum(counts) == 0:
             return [FramePoses.empty(f.shape[1], f.shape[0]) for f in frames]
-        all_crops = np.concatenate([c[0] for c in crops], axis=0)
-        all_affines = np.concatenate([c[1] for c in crops], axis=0)
-        batch = self.landmarker.run(all_crops, all_affines)
-        t.lap("stage2_landmarks")
+        # Per frame: its known people, then its new ones (the order of rois).
+        k_counts, f_counts = [len(r) for r in known], [len(r) for r in fresh]
+        k_start, f_start = np.cumsum([0, *k_counts]), np.cumsum([0, *f_counts])
+        order = np.concatenate([
+            np.concatenate([np.arange(k_start[i], k_start[i + 1]),
+                            len(known_batch) + np.arange(f_start[i], f_start[i + 1])])
+            for i in range(len(frames))
+        ]).astype(np.int64)  # fmt: skip
+        batch = LandmarkBatch.cat([known_batch, fresh_batch]).take(order)
         joints_2d, joints_3d, confidence = landmarks_to_skeleton(batch)
         nxt = rois_from_landmarks(batch)
         regions = np.concatenate([nxt.center, nxt.size[:, None], nxt.rotation[:, None]], axis=1)
@@ -175,6 +211,31 @@ class DefaultEstimator:
             )
         t.lap("skeleton")
         return results
+
+    def _propose(
+        self,
+        frames: Sequence[np.ndarray],
+        plans: Sequence[ProposalPlan],
+        priors: Sequence[np.ndarray | None],
+    ) -> tuple[list[MoveNetPeople], float]:
+        """Stage I of every frame (on the proposal thread) and its milliseconds."""
+        t0 = time.perf_counter()
+        people = [
+            self.proposer.propose(f, plan, prior) if plan.looks else MoveNetPeople.empty()
+            for f, plan, prior in zip(frames, plans, priors, strict=True)
+        ]
+        return people, (time.perf_counter() - t0) * 1e3
+
+    def _landmarks(self, frames: Sequence[np.ndarray], rois: Sequence[Rois]) -> LandmarkBatch:
+        """BlazePose on the given regions of every frame, in one batch (frame by frame)."""
+        crops = [crop_rois(f, r) for f, r in zip(frames, rois, strict=True) if len(r)]
+        if not crops:
+            return self.landmarker.run(
+                np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.float32), np.zeros((0, 2, 3))
+            )
+        return self.landmarker.run(
+            np.concatenate([c[0] for c in crops]), np.concatenate([c[1] for c in crops])
+        )
 
 
 def _as_rois(regions: np.ndarray) -> Rois:
@@ -230,3 +291,14 @@ def distinct_people(regions: np.ndarray, scores: np.ndarray, same_person: float)
                 if d < same_person * max(regions[i, 2], regions[j, 2]):
                     keep[j] = False
     return keep
+
+
+def landmark_lanes(options: EstimatorOptions, session: ort.InferenceSession) -> tuple[int, int]:
+    """(lanes, intra-op threads per lane) for the landmark model: lanes only on a CPU
+    provider, ``options.landmark_lanes`` or two where there are at least two cores, the
+    cores shared among them."""
+    if on_device(session):
+        return 1, 0
+    cores = options.threads or os.cpu_count() or 1
+    lanes = options.landmark_lanes or (2 if cores >= 2 else 1)
+    return lanes, max(1, cores // lanes)
