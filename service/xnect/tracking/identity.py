@@ -17,7 +17,6 @@ entering, leaving, or hidden.
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,13 +46,11 @@ def torso_boxes(
     p = joints_2d.shape[0]
     pts = joints_2d[:, TORSO_JOINTS]
     ok = (confidence[:, TORSO_JOINTS] >= min_confidence) & np.all(np.isfinite(pts), axis=-1)
-    big = np.where(ok[..., None], pts, np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lo = np.nanmin(big, axis=1)
-        hi = np.nanmax(big, axis=1)
-    w = hi[:, 0] - lo[:, 0]
-    box = np.stack([lo[:, 0] + 0.1 * w, lo[:, 1], hi[:, 0] - 0.1 * w, hi[:, 1]], axis=1)
+    lo = np.where(ok[..., None], pts, np.inf).min(axis=1)  # ±inf where none is seen
+    hi = np.where(ok[..., None], pts, -np.inf).max(axis=1)
+    with np.errstate(invalid="ignore"):  # nobody's torso seen: NaN, the fallback below
+        w = hi[:, 0] - lo[:, 0]
+        box = np.stack([lo[:, 0] + 0.1 * w, lo[:, 1], hi[:, 0] - 0.1 * w, hi[:, 1]], axis=1)
     fb = fallback.astype(np.float64)
     fw, fh = fb[:, 2] - fb[:, 0], fb[:, 3] - fb[:, 1]
     fbox = np.stack(
@@ -61,8 +58,7 @@ def torso_boxes(
         axis=1,
     )
     use_fb = (ok.sum(axis=1) < 3) | ~np.all(np.isfinite(box), axis=1)
-    box = np.where(use_fb[:, None], fbox, box)
-    box = np.nan_to_num(box)
+    box = np.nan_to_num(np.where(use_fb[:, None], fbox, box))
     box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, width)
     box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, height)
     return np.round(box).astype(np.int64).reshape(p, 4)
@@ -185,10 +181,14 @@ def assign(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n, m = cost.shape
     if n == 0 or m == 0:
         return np.zeros((0, 2), int), np.arange(n), np.arange(m)
-    finite = np.where(np.isfinite(cost), cost, _BIG)
-    rows, cols = linear_sum_assignment(finite)
+    if n == 1 or m == 1:  # one row or column: the assignment is its cheapest entry
+        k = int(np.argmin(cost))
+        rows, cols = np.array([k // m]), np.array([k % m])
+    else:
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, _BIG))
     keep = np.isfinite(cost[rows, cols])
     matches = np.stack([rows[keep], cols[keep]], axis=1)
-    um_rows = np.setdiff1d(np.arange(n), matches[:, 0])
-    um_cols = np.setdiff1d(np.arange(m), matches[:, 1])
-    return matches, um_rows, um_cols
+    free_rows, free_cols = np.ones(n, bool), np.ones(m, bool)
+    free_rows[matches[:, 0]] = False
+    free_cols[matches[:, 1]] = False
+    return matches, np.flatnonzero(free_rows), np.flatnonzero(free_cols)

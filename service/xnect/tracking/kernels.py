@@ -517,3 +517,111 @@ def zxy_quaternions(angles: np.ndarray) -> np.ndarray:
         sign = -1.0 if w < 0 else 1.0
         out[i, 0], out[i, 1], out[i, 2], out[i, 3] = sign * x, sign * y, sign * z, sign * w
     return out
+
+
+# --------------------------------------------------------------------------- 1€ filter
+
+
+@nb.njit(cache=True)
+def one_euro_step(
+    x: np.ndarray,
+    prev: np.ndarray,
+    prev_dx: np.ndarray,
+    dt: np.ndarray,
+    min_cutoff: float,
+    beta: float,
+    d_cutoff: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One 1€ step (``one_euro``) of N filters of K values each: x, prev, prev_dx (N, K),
+    dt (N,) seconds → filtered values and their low-passed speeds (N, K). A non-finite x
+    holds the previous value (``one_euro.filter_many``)."""
+    n, k = x.shape
+    out = np.empty((n, k))
+    out_dx = np.empty((n, k))
+    tau_d = 1.0 / (2.0 * math.pi * d_cutoff)
+    for i in range(n):
+        a_d = 1.0 / (1.0 + tau_d / dt[i])
+        for j in range(k):
+            v = x[i, j]
+            if not math.isfinite(v):
+                v = prev[i, j]
+            dx = (v - prev[i, j]) / dt[i]
+            dx = a_d * dx + (1.0 - a_d) * prev_dx[i, j]
+            tau = 1.0 / (2.0 * math.pi * (min_cutoff + beta * abs(dx)))
+            a = 1.0 / (1.0 + tau / dt[i])
+            out[i, j] = a * v + (1.0 - a) * prev[i, j]
+            out_dx[i, j] = dx
+    return out, out_dx
+
+
+# --------------------------------------------------------------------------- floor roots
+
+
+@nb.njit(cache=True)
+def cv_predict(
+    x: np.ndarray, cov: np.ndarray, dt: np.ndarray, accel_sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity prediction (``roots.predict``) of P states (P, 4) x, z, vx, vz with
+    covariances (P, 4, 4) over dt (P,) seconds, white-noise acceleration accel_sigma m/s²."""
+    p = x.shape[0]
+    xo = np.empty_like(x)
+    co = np.empty_like(cov)
+    a2 = accel_sigma * accel_sigma
+    f = np.eye(4)
+    q = np.zeros((4, 4))
+    for i in range(p):
+        t = dt[i]
+        f[0, 2] = f[1, 3] = t
+        for a in range(2):
+            q[a, a] = a2 * t**4 / 4
+            q[a, a + 2] = q[a + 2, a] = a2 * t**3 / 2
+            q[a + 2, a + 2] = a2 * t**2
+        xo[i] = f @ x[i]
+        co[i] = f @ cov[i] @ f.T + q
+    return xo, co
+
+
+@nb.njit(cache=True)
+def cv_correct(
+    x: np.ndarray,
+    cov: np.ndarray,
+    z: np.ndarray,
+    r: np.ndarray,
+    skipped: np.ndarray,
+    gate: float,
+    max_outliers: int,
+    manoeuvre_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kalman correction of P predicted states by floor measurements z (P, 2) with
+    covariances r (P, 2, 2), gated as ``roots.correct`` documents; returns the states,
+    covariances and which measurements were skipped (P,) bool."""
+    p = x.shape[0]
+    xo = x.copy()
+    co = cov.copy()
+    skip = np.zeros(p, np.bool_)
+    for i in range(p):
+        c = cov[i].copy()
+        i0, i1 = z[i, 0] - x[i, 0], z[i, 1] - x[i, 1]
+        s00, s01, s11 = c[0, 0] + r[i, 0, 0], c[0, 1] + r[i, 0, 1], c[1, 1] + r[i, 1, 1]
+        s10 = c[1, 0] + r[i, 1, 0]
+        det = s00 * s11 - s01 * s10
+        d2 = (i0 * (s11 * i0 - s01 * i1) + i1 * (-s10 * i0 + s00 * i1)) / det
+        outlier = d2 > gate * gate
+        if outlier and skipped[i] < max_outliers:
+            skip[i] = True
+            continue
+        if outlier:  # a manoeuvre: widen by the innovation, then take it
+            jump = np.array([[i0 * i0, i0 * i1], [i1 * i0, i1 * i1]])
+            c[0:2, 0:2] += jump
+            c[2:4, 2:4] += jump / manoeuvre_s**2
+            s00, s01 = c[0, 0] + r[i, 0, 0], c[0, 1] + r[i, 0, 1]
+            s10, s11 = c[1, 0] + r[i, 1, 0], c[1, 1] + r[i, 1, 1]
+            det = s00 * s11 - s01 * s10
+        inv = np.array([[s11, -s01], [-s10, s00]]) / det
+        k = c[:, 0:2] @ inv  # (4, 2)
+        xo[i] = x[i] + k @ np.array([i0, i1])
+        kh = np.zeros((4, 4))
+        kh[:, 0:2] = k
+        new = (np.eye(4) - kh) @ c
+        co[i] = 0.5 * (new + new.T)
+    return xo, co, skip

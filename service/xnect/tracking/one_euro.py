@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from xnect.tracking import kernels
+
 
 @dataclass(frozen=True)
 class OneEuroParams:
@@ -64,18 +66,6 @@ class OneEuroFilter:
         return filter_many([self], np.asarray(x, np.float64)[None], t)[0]
 
 
-def _step(
-    x: np.ndarray, prev: np.ndarray, prev_dx: np.ndarray, dt: np.ndarray, p: OneEuroParams
-) -> tuple[np.ndarray, np.ndarray]:
-    """One 1€ step of stacked filters: x, prev, prev_dx (N, ...), dt (N, ...) broadcastable
-    → filtered x and its low-passed speed."""
-    dx = (x - prev) / dt
-    a_d = smoothing_factor(dt, p.d_cutoff)  # type: ignore[arg-type]
-    dx = a_d * dx + (1.0 - a_d) * prev_dx
-    a = smoothing_factor(dt, p.min_cutoff + p.beta * np.abs(dx))  # type: ignore[arg-type]
-    return a * x + (1.0 - a) * prev, dx
-
-
 def filter_many(filters: list[OneEuroFilter], x: np.ndarray, t: float) -> np.ndarray:
     """Step each filter with its row of x (N, ...) at time t (seconds): one vectorised update
     for the filters that have state (all must share their params), a start for the others.
@@ -92,7 +82,7 @@ def filter_many(filters: list[OneEuroFilter], x: np.ndarray, t: float) -> np.nda
     if not going:
         return out
     params = filters[going[0]].params
-    if any(filters[i].params != params for i in going):
+    if any(filters[i].params is not params and filters[i].params != params for i in going):
         raise ValueError("filter_many: the filters must share their parameters")
     prev = np.stack([filters[i]._x for i in going])  # type: ignore[misc]
     if prev.shape[1:] != x.shape[1:]:
@@ -103,9 +93,12 @@ def filter_many(filters: list[OneEuroFilter], x: np.ndarray, t: float) -> np.nda
     dt = np.array([t - filters[i]._t for i in going])  # type: ignore[operator]
     last = np.array([filters[i]._dt for i in going])
     dt = np.where(dt > 0, dt, last)  # a repeated or earlier timestamp: the previous dt
-    xs = x[going]
-    xs = np.where(np.isfinite(xs), xs, prev)
-    new, new_dx = _step(xs, prev, prev_dx, dt.reshape(-1, *([1] * (x.ndim - 1))), params)
+    n = len(going)
+    new, new_dx = kernels.one_euro_step(
+        x[going].reshape(n, -1), prev.reshape(n, -1), prev_dx.reshape(n, -1), dt,
+        params.min_cutoff, params.beta, params.d_cutoff,
+    )  # fmt: skip
+    new, new_dx = new.reshape(prev.shape), new_dx.reshape(prev.shape)
     for k, i in enumerate(going):
         f = filters[i]
         f._x, f._dx, f._t, f._dt = new[k], new_dx[k], t, float(dt[k])

@@ -9,7 +9,7 @@ deviations from the prediction is skipped (the person coasts on its velocity, e.
 wrong match) up to ``max_outliers`` frames in a row; a further one is a manoeuvre, taken
 with a widened covariance. The height
 above the floor is filtered apart (a 1€ filter in the tracker), so a jump does not bend the
-floor track. All functions take stacked arrays over P people; no loop over people.
+floor track. All functions take stacked arrays over P people (the filter steps are compiled).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+from xnect.tracking import kernels
 
 
 @dataclass(frozen=True)
@@ -56,19 +56,11 @@ def start(
 def predict(
     x: np.ndarray, cov: np.ndarray, dt: np.ndarray, options: RootFilterOptions
 ) -> tuple[np.ndarray, np.ndarray]:
-    """States (P, 4), covariances (P, 4, 4), time steps dt (P,) seconds → predicted."""
-    p = x.shape[0]
-    f = np.tile(np.eye(4), (p, 1, 1))
-    f[:, 0, 2] = f[:, 1, 3] = dt
-    q = np.zeros((p, 4, 4))
-    a2 = options.accel_sigma**2
-    for i in (0, 1):  # the discrete white-noise-acceleration model, per axis
-        q[:, i, i] = a2 * dt**4 / 4
-        q[:, i, i + 2] = q[:, i + 2, i] = a2 * dt**3 / 2
-        q[:, i + 2, i + 2] = a2 * dt**2
-    x = np.einsum("pab,pb->pa", f, x)
-    cov = f @ cov @ f.transpose(0, 2, 1) + q
-    return x, cov
+    """States (P, 4), covariances (P, 4, 4), time steps dt (P,) seconds → predicted
+    (F x, F P Fᵀ + Q: the discrete white-noise-acceleration model, per axis; compiled,
+    ``kernels.cv_predict``)."""
+    return kernels.cv_predict(np.asarray(x, np.float64), np.asarray(cov, np.float64),
+                              np.asarray(dt, np.float64), options.accel_sigma)  # fmt: skip
 
 
 def correct(
@@ -82,26 +74,15 @@ def correct(
     """Predicted states (P, 4) / covariances (P, 4, 4), measurements z (P, 2) with covariances
     r (P, 2, 2), and the measurements skipped in a row before this one (P,) → corrected states
     and covariances, and (P,) bool: this measurement was skipped (the state left as
-    predicted). After ``max_outliers`` skipped in a row the person really moved (a turn, a
-    stop): the covariance is widened by the innovation (position, and velocity over
-    ``manoeuvre_s``) and the measurement taken."""
-    innov = z - x[:, 0:2]
-    s = cov[:, 0:2, 0:2] + r
-    d2 = np.einsum("pa,pab,pb->p", innov, np.linalg.inv(s), innov)
-    outlier = d2 > options.gate**2
-    forced = outlier & (skipped >= options.max_outliers)
-    if forced.any():
-        jump = np.einsum("pa,pb->pab", innov, innov) * forced[:, None, None]
-        cov = cov.copy()
-        cov[:, 0:2, 0:2] += jump
-        cov[:, 2:4, 2:4] += jump / options.manoeuvre_s**2
-        s = cov[:, 0:2, 0:2] + r
-    k = cov[:, :, 0:2] @ np.linalg.inv(s)  # (P, 4, 2)
-    x_new = x + np.einsum("pab,pb->pa", k, innov)
-    cov_new = (np.eye(4) - k @ _H) @ cov
-    cov_new = 0.5 * (cov_new + cov_new.transpose(0, 2, 1))
-    skip = outlier & ~forced
-    return (np.where(skip[:, None], x, x_new), np.where(skip[:, None, None], cov, cov_new), skip)
+    predicted: its Mahalanobis distance exceeds ``gate``). After ``max_outliers`` skipped in
+    a row the person really moved (a turn, a stop): the covariance is widened by the
+    innovation (position, and velocity over ``manoeuvre_s``) and the measurement taken.
+    Compiled (``kernels.cv_correct``)."""
+    f64 = np.float64
+    return kernels.cv_correct(
+        np.asarray(x, f64), np.asarray(cov, f64), np.asarray(z, f64), np.asarray(r, f64),
+        np.asarray(skipped, np.int64), options.gate, options.max_outliers, options.manoeuvre_s,
+    )  # fmt: skip
 
 
 def ray_covariance(
