@@ -131,9 +131,11 @@ class FitProblem:
         scale: np.ndarray | None = None,
         theta_prev: np.ndarray | None = None,
         theta_prev2: np.ndarray | None = None,
+        has_prev2: np.ndarray | None = None,
     ) -> FitProblem:
         """Build from predictions: E3D weight 1 on finite 3D joints, E2D weight = per-joint
-        weight × confidence on finite 2D joints. Missing previous θ: no temporal terms."""
+        weight × confidence on finite 2D joints. Missing previous θ: no temporal terms;
+        has_prev2 (P,) bool: which people's theta_prev2 is real (default: all when given)."""
         p = offsets.shape[0]
         ok3 = np.all(np.isfinite(target_3d), axis=-1)
         ok2 = np.all(np.isfinite(target_2d), axis=-1) & np.isfinite(confidence)
@@ -148,7 +150,7 @@ class FitProblem:
             theta_prev=zeros if theta_prev is None else theta_prev,
             theta_prev2=zeros if theta_prev2 is None else theta_prev2,
             has_prev=np.full(p, theta_prev is not None),
-            has_prev2=np.full(p, theta_prev2 is not None),
+            has_prev2=np.full(p, theta_prev2 is not None) if has_prev2 is None else has_prev2,
         )
 
     def select(self, idx: np.ndarray) -> FitProblem:
@@ -345,23 +347,10 @@ def translation_from_2d(
     of the linearised reprojection fx(X+tx) = (u−cx)(Z+tz), fy(Y+ty) = (v−cy)(Z+tz).
     People with fewer than 3 usable joints (or a solution behind the camera) are put on the
     ray through their mean 2D position at ``fallback_depth``, or get NaN when it is None."""
-    p = rel_cam.shape[0]
     du = target_2d[..., 0] - camera.cx
     dv = target_2d[..., 1] - camera.cy
-    x, y, z = rel_cam[..., 0], rel_cam[..., 1], rel_cam[..., 2]
-    zeros = np.zeros_like(du)
-    a = np.stack(
-        [
-            np.stack([np.full_like(du, camera.fx), zeros, -du], -1),
-            np.stack([zeros, np.full_like(dv, camera.fy), -dv], -1),
-        ],
-        axis=2,
-    ).reshape(p, -1, 3)
-    b = np.stack([du * z - camera.fx * x, dv * z - camera.fy * y], axis=2).reshape(p, -1)
-    w = np.repeat(weight_2d, 2, axis=1)
-    ata = np.einsum("pra,pr,prb->pab", a, w, a) + 1e-9 * np.eye(3)
-    atb = np.einsum("pra,pr,pr->pa", a, w, b)
-    t = np.linalg.solve(ata, atb[..., None])[..., 0]
+    rel, w = np.asarray(rel_cam, np.float64), np.asarray(weight_2d, np.float64)
+    t = kernels.translation_lsq(rel, du, dv, w, camera.fx, camera.fy)
     enough = (weight_2d > 0.05).sum(axis=1) >= 3
     bad = ~enough | ~np.isfinite(t).all(axis=1) | (t[:, 2] < 0.3)
     if fallback_depth is None:

@@ -618,10 +618,41 @@ def cv_correct(
             s10, s11 = c[1, 0] + r[i, 1, 0], c[1, 1] + r[i, 1, 1]
             det = s00 * s11 - s01 * s10
         inv = np.array([[s11, -s01], [-s10, s00]]) / det
-        k = c[:, 0:2] @ inv  # (4, 2)
+        k = np.ascontiguousarray(c[:, 0:2]) @ inv  # (4, 2)
         xo[i] = x[i] + k @ np.array([i0, i1])
         kh = np.zeros((4, 4))
         kh[:, 0:2] = k
         new = (np.eye(4) - kh) @ c
         co[i] = 0.5 * (new + new.T)
     return xo, co, skip
+
+
+@nb.njit(cache=True)
+def translation_lsq(
+    rel: np.ndarray, du: np.ndarray, dv: np.ndarray, w: np.ndarray, fx: float, fy: float
+) -> np.ndarray:
+    """Weighted least-squares root translations (P, 3) of ``fitting.translation_from_2d``:
+    rel (P, J, 3) the placed-to-be skeleton, du / dv (P, J) the 2D targets minus the
+    principal point, w (P, J) weights; the rows fx (X + tx) = du (Z + tz) and
+    fy (Y + ty) = dv (Z + tz) per joint, their 3 × 3 normal equations (+ 1e-9 I) solved."""
+    p, nj = w.shape
+    out = np.empty((p, 3))
+    for i in range(p):
+        a = np.eye(3) * 1e-9
+        b = np.zeros(3)
+        for j in range(nj):
+            wt = w[i, j]
+            u, v = du[i, j], dv[i, j]
+            b1 = u * rel[i, j, 2] - fx * rel[i, j, 0]
+            b2 = v * rel[i, j, 2] - fy * rel[i, j, 1]
+            a[0, 0] += wt * fx * fx
+            a[0, 2] -= wt * fx * u
+            a[1, 1] += wt * fy * fy
+            a[1, 2] -= wt * fy * v
+            a[2, 2] += wt * (u * u + v * v)
+            b[0] += wt * fx * b1
+            b[1] += wt * fy * b2
+            b[2] -= wt * (u * b1 + v * b2)
+        a[2, 0], a[2, 1] = a[0, 2], a[1, 2]
+        out[i] = np.linalg.solve(a, b)
+    return out

@@ -258,12 +258,19 @@ def canonical_quaternions(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:] < 0, -q, q)
 
 
+def _unit_directions(rest_offsets: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(rest_offsets, axis=-1)
+    return np.divide(rest_offsets, norm[:, None], out=np.zeros_like(rest_offsets),
+                     where=norm[:, None] > 0)  # fmt: skip
+
+
+_REST_UNIT = _unit_directions(REST_OFFSETS)
+
+
 def bone_offsets(lengths: np.ndarray, rest_offsets: np.ndarray = REST_OFFSETS) -> np.ndarray:
     """lengths (P, J) metres (bone from the parent to each joint; the root's is ignored) →
     offsets (P, J, 3) along the rest directions."""
-    norm = np.linalg.norm(rest_offsets, axis=-1)
-    unit = np.divide(rest_offsets, norm[:, None], out=np.zeros_like(rest_offsets),
-                     where=norm[:, None] > 0)  # fmt: skip
+    unit = _REST_UNIT if rest_offsets is REST_OFFSETS else _unit_directions(rest_offsets)
     return unit[None] * lengths[..., None]
 
 

@@ -13,7 +13,7 @@ the world frame.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -545,7 +545,7 @@ class Tracker:
                 ]
             )
         target_3d = np.stack([np.where(tr.finite_3d[:, None], tr.in_3d, np.nan) for tr in tracks])
-        prob = FitProblem.new(
+        return FitProblem.new(
             offsets=bone_offsets(np.stack([tr.lengths for tr in tracks])),
             target_3d=target_3d,
             target_2d=np.stack([tr.in_2d for tr in tracks]),
@@ -553,11 +553,8 @@ class Tracker:
             scale=np.array([tr.scale for tr in tracks]),
             theta_prev=prev,
             theta_prev2=prev2,
+            has_prev2=np.array([tr.theta_prev is not None for tr in tracks]) if with_prev else None,
         )
-        if with_prev:
-            has2 = np.array([tr.theta_prev is not None for tr in tracks])
-            prob = replace(prob, has_prev2=has2)
-        return prob
 
     def _fit(self, tracks: list[_Track]) -> None:
         opt = self.options
