@@ -23,7 +23,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from xnect.skeleton import JOINT_NAMES
-from xnect.tracking.kernels import HDIV, SDIV, hs_counts
+from xnect.tracking.kernels import HDIV, SDIV, hs_counts, torso_box_floats
 
 HIST_BINS = (30, 30)
 TORSO_JOINTS = np.array(
@@ -44,21 +44,11 @@ def torso_boxes(
     x1, y1 clipped to the image. The box spans the confident shoulders and hips, shrunk by
     10 % horizontally; with fewer than 3 of them, the upper-middle part of the person box."""
     p = joints_2d.shape[0]
-    pts = joints_2d[:, TORSO_JOINTS]
-    ok = (confidence[:, TORSO_JOINTS] >= min_confidence) & np.all(np.isfinite(pts), axis=-1)
-    lo = np.where(ok[..., None], pts, np.inf).min(axis=1)  # ±inf where none is seen
-    hi = np.where(ok[..., None], pts, -np.inf).max(axis=1)
-    with np.errstate(invalid="ignore"):  # nobody's torso seen: NaN, the fallback below
-        w = hi[:, 0] - lo[:, 0]
-        box = np.stack([lo[:, 0] + 0.1 * w, lo[:, 1], hi[:, 0] - 0.1 * w, hi[:, 1]], axis=1)
-    fb = fallback.astype(np.float64)
-    fw, fh = fb[:, 2] - fb[:, 0], fb[:, 3] - fb[:, 1]
-    fbox = np.stack(
-        [fb[:, 0] + 0.25 * fw, fb[:, 1] + 0.2 * fh, fb[:, 2] - 0.25 * fw, fb[:, 1] + 0.55 * fh],
-        axis=1,
-    )
-    use_fb = (ok.sum(axis=1) < 3) | ~np.all(np.isfinite(box), axis=1)
-    box = np.nan_to_num(np.where(use_fb[:, None], fbox, box))
+    box = np.nan_to_num(torso_box_floats(
+        np.asarray(joints_2d[:, TORSO_JOINTS], np.float64),
+        np.asarray(confidence[:, TORSO_JOINTS], np.float64),
+        np.asarray(fallback, np.float64).reshape(p, 4), min_confidence,
+    ))  # fmt: skip
     box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, width)
     box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, height)
     return np.round(box).astype(np.int64).reshape(p, 4)

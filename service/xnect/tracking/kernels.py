@@ -656,3 +656,36 @@ def translation_lsq(
         a[2, 0], a[2, 1] = a[0, 2], a[1, 2]
         out[i] = np.linalg.solve(a, b)
     return out
+
+
+# --------------------------------------------------------------------------- torso boxes
+
+
+@nb.njit(cache=True)
+def torso_box_floats(
+    points: np.ndarray, confidence: np.ndarray, fallback: np.ndarray, min_confidence: float
+) -> np.ndarray:
+    """(P, 4) float torso boxes x0, y0, x1, y1 (``identity.torso_boxes`` before clipping):
+    points (P, T, 2) px and confidence (P, T) of the torso joints, fallback (P, 4) person
+    boxes. With at least 3 confident finite joints, their box shrunk by 10 % horizontally;
+    else the upper-middle part of the person box."""
+    p, t = confidence.shape
+    out = np.empty((p, 4))
+    for i in range(p):
+        n = 0
+        lx = ly = np.inf
+        hx = hy = -np.inf
+        for k in range(t):
+            x, y = points[i, k, 0], points[i, k, 1]
+            if confidence[i, k] >= min_confidence and math.isfinite(x) and math.isfinite(y):
+                n += 1
+                lx, ly, hx, hy = min(lx, x), min(ly, y), max(hx, x), max(hy, y)
+        if n >= 3:
+            w = hx - lx
+            out[i, 0], out[i, 1], out[i, 2], out[i, 3] = lx + 0.1 * w, ly, hx - 0.1 * w, hy
+        else:
+            x0, y0, x1, y1 = fallback[i, 0], fallback[i, 1], fallback[i, 2], fallback[i, 3]
+            fw, fh = x1 - x0, y1 - y0
+            out[i, 0], out[i, 1] = x0 + 0.25 * fw, y0 + 0.2 * fh
+            out[i, 2], out[i, 3] = x1 - 0.25 * fw, y0 + 0.55 * fh
+    return out

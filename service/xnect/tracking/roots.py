@@ -91,11 +91,16 @@ def ray_covariance(
     """(P, 2, 2) floor-plane covariance of a measurement with standard deviation along_sd (P,)
     along the horizontal view direction (P, 2) (unit) and across_sd (P,) across it."""
     u = direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
-    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
-    return (along_sd[:, None, None] ** 2 * np.einsum("pa,pb->pab", u, u)
-            + across_sd[:, None, None] ** 2 * np.einsum("pa,pb->pab", v, v))  # fmt: skip
+    a2, c2 = along_sd**2, across_sd**2
+    ux, uz = u[:, 0], u[:, 1]  # v = (−uz, ux) across the ray
+    xx = a2 * ux * ux + c2 * uz * uz
+    xz = (a2 - c2) * ux * uz
+    zz = a2 * uz * uz + c2 * ux * ux
+    return np.stack([xx, xz, xz, zz], axis=1).reshape(-1, 2, 2)
 
 
 def position_sd(cov: np.ndarray) -> np.ndarray:
-    """(P,) standard deviation of the floor position along its worst axis, metres."""
-    return np.sqrt(np.linalg.eigvalsh(cov[:, 0:2, 0:2])[:, -1])
+    """(P,) standard deviation of the floor position along its worst axis, metres (the
+    square root of the position block's larger eigenvalue, in closed form)."""
+    a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
+    return np.asarray(np.sqrt(0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b)))
