@@ -13,7 +13,7 @@ from xnect.tracking.identity import (
     appearance_distance,
     appearance_histograms,
     assign,
-    pose2d_distance,
+    pose_distances,
     torso_boxes,
 )
 from xnect.tracking.tracker import Tracker, TrackerOptions
@@ -48,9 +48,15 @@ def test_histograms_and_distances() -> None:
     assert d[0, 0] < 0.05 and d[1, 1] < 0.05 and d[0, 1] > 0.5
     empty = appearance_distance(np.zeros((1, 30, 30)), hist)
     np.testing.assert_array_equal(empty, 1.0)
-    d2 = pose2d_distance(fp.joints_2d, fp.confidence, fp.joints_2d, fp.confidence,
-                         np.array([100.0, 100.0]))  # fmt: skip
+    d2, d3 = pose_distances(fp.joints_2d, fp.confidence, fp.joints_2d, fp.confidence,
+                            np.array([100.0, 100.0]), fp.joints_3d, fp.joints_3d)  # fmt: skip
     assert d2[0, 0] == 0.0 and d2[0, 1] > 1.0
+    assert d3[0, 0] == 0.0 and d3[0, 1] == d3[1, 0] > 0.0
+    lonely = fp.confidence.copy()
+    lonely[1] = 0.0  # nothing confident in common: a large 2D distance
+    d2, _ = pose_distances(fp.joints_2d, fp.confidence, fp.joints_2d, lonely,
+                           np.array([100.0, 100.0]), fp.joints_3d, fp.joints_3d)  # fmt: skip
+    assert d2[0, 1] > 1e5
 
 
 def test_assign_respects_forbidden_pairs() -> None:

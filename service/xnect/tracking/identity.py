@@ -7,7 +7,7 @@ joints, normalised to sum 1. Dissimilarities:
   difference of class probabilities behaves the same but is less even across bins);
 * 2D pose: mean pixel distance over joints confident in both, divided by the track's torso
   scale (the 2D box height), so it is resolution independent;
-* 3D pose: mean root-relative joint distance in metres.
+* 3D pose: mean root-relative joint distance in metres (both in ``pose_distances``).
 
 The assignment minimises the weighted sum with ``scipy.optimize.linear_sum_assignment``;
 pairs above the dissimilarity threshold (or outside the gates) stay unmatched: people
@@ -23,6 +23,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from xnect.skeleton import JOINT_NAMES
+from xnect.tracking import kernels
 from xnect.tracking.kernels import HDIV, SDIV, hs_counts, torso_box_floats
 
 HIST_BINS = (30, 30)
@@ -111,28 +112,28 @@ def appearance_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(empty, 1.0, d)
 
 
-def pose2d_distance(
-    x: np.ndarray,
+def pose_distances(
+    x2: np.ndarray,
     cx: np.ndarray,
-    y: np.ndarray,
+    y2: np.ndarray,
     cy: np.ndarray,
     scale: np.ndarray,
+    x3: np.ndarray,
+    y3: np.ndarray,
     min_confidence: float = 0.3,
-) -> np.ndarray:
-    """x (N, J, 2) px with confidences cx (N, J); y (M, J, 2), cy (M, J); scale (M,) px →
-    (N, M) mean distance over joints confident in both, in units of scale. Pairs with no
-    common joint get a large value."""
-    both = (cx[:, None] >= min_confidence) & (cy[None] >= min_confidence)  # (N, M, J)
-    d = np.linalg.norm(x[:, None] - y[None], axis=-1)
-    d = np.where(both, d, 0.0)
-    n = both.sum(axis=-1)
-    mean = d.sum(axis=-1) / np.maximum(n, 1)
-    return np.where(n > 0, mean / np.maximum(scale[None], 1.0), _BIG)
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 2D and 3D pose dissimilarities (N, M) of N detections and M tracks, in one
+    compiled pass (``kernels.pose_distances``).
 
-
-def pose3d_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, J, 3), (M, J, 3) root-relative metres → (N, M) mean joint distance (metres)."""
-    return np.asarray(np.linalg.norm(a[:, None] - b[None], axis=-1).mean(axis=-1))
+    2D: x2 (N, J, 2) px with confidences cx (N, J) against y2 (M, J, 2), cy (M, J): the mean
+    distance over joints confident in both, in units of the track's scale (M,) px (its box
+    height); pairs with no common joint get a large value. 3D: x3 (N, J, 3) against y3
+    (M, J, 3), root-relative metres: the mean joint distance."""
+    f64 = np.float64
+    return kernels.pose_distances(
+        np.asarray(x2, f64), np.asarray(cx, f64), np.asarray(y2, f64), np.asarray(cy, f64),
+        np.asarray(scale, f64), np.asarray(x3, f64), np.asarray(y3, f64), min_confidence, _BIG,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -689,3 +689,41 @@ def torso_box_floats(
             out[i, 0], out[i, 1] = x0 + 0.25 * fw, y0 + 0.2 * fh
             out[i, 2], out[i, 3] = x1 - 0.25 * fw, y0 + 0.55 * fh
     return out
+
+
+# --------------------------------------------------------------------------- identity
+
+
+@nb.njit(cache=True)
+def pose_distances(
+    x2: np.ndarray,
+    cx: np.ndarray,
+    y2: np.ndarray,
+    cy: np.ndarray,
+    scale: np.ndarray,
+    x3: np.ndarray,
+    y3: np.ndarray,
+    min_confidence: float,
+    big: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 2D and 3D pose dissimilarities (N, M) of ``identity.pose_distances``: x2 (N, J, 2)
+    px with confidences cx (N, J) against y2 (M, J, 2), cy (M, J), in units of scale (M,) px
+    (``big`` where no joint is confident in both); x3 (N, J, 3) against y3 (M, J, 3)
+    root-relative metres, the mean joint distance."""
+    n, nj = cx.shape
+    m = cy.shape[0]
+    d2 = np.empty((n, m))
+    d3 = np.empty((n, m))
+    for a in range(n):
+        for b in range(m):
+            s2, c, s3 = 0.0, 0, 0.0
+            for j in range(nj):
+                if cx[a, j] >= min_confidence and cy[b, j] >= min_confidence:
+                    s2 += math.sqrt((x2[a, j, 0] - y2[b, j, 0]) ** 2
+                                    + (x2[a, j, 1] - y2[b, j, 1]) ** 2)  # fmt: skip
+                    c += 1
+                s3 += math.sqrt((x3[a, j, 0] - y3[b, j, 0]) ** 2 + (x3[a, j, 1] - y3[b, j, 1]) ** 2
+                                + (x3[a, j, 2] - y3[b, j, 2]) ** 2)  # fmt: skip
+            d2[a, b] = s2 / c / max(scale[b], 1.0) if c > 0 else big
+            d3[a, b] = s3 / nj
+    return d2, d3

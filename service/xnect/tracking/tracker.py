@@ -36,8 +36,7 @@ from xnect.tracking.identity import (
     appearance_histograms,
     assign,
     combined_cost,
-    pose2d_distance,
-    pose3d_distance,
+    pose_distances,
     torso_boxes,
 )
 from xnect.tracking.kinematics import (
@@ -408,18 +407,9 @@ class Tracker:
         det_for: dict[int, int] = {}
         unmatched = np.arange(det.size)
         if recent and det.size:
-            cost = combined_cost(
-                appearance_distance(det.hists, np.stack([tr.appearance for tr in recent])),
-                pose2d_distance(
-                    det.j2d, det.conf,
-                    np.stack([tr.predicted_2d(t_us) for tr in recent]),
-                    np.stack([tr.conf for tr in recent]),
-                    np.array([tr.box_height for tr in recent]),
-                ),
-                pose3d_distance(det.j3d, np.stack([tr.raw_3d for tr in recent])),
-                opt.match,
-            )  # fmt: skip
-            matches, unmatched, _ = assign(cost)
+            d2, d3 = self._pose_distances(det, np.arange(det.size), recent, t_us)
+            app = appearance_distance(det.hists, np.stack([tr.appearance for tr in recent]))
+            matches, unmatched, _ = assign(combined_cost(app, d2, d3, opt.match))
             for d, k in matches:
                 det_for[id(recent[k])] = int(d)
                 if recent[k].state == LOST:
@@ -428,13 +418,7 @@ class Tracker:
             dt = np.array([(t_us - tr.last_us) * 1e-6 for tr in lost])
             app = appearance_distance(det.hists[unmatched],
                                       np.stack([tr.appearance for tr in lost]))  # fmt: skip
-            d2 = pose2d_distance(
-                det.j2d[unmatched], det.conf[unmatched],
-                np.stack([tr.predicted_2d(t_us) for tr in lost]),
-                np.stack([tr.conf for tr in lost]),
-                np.array([tr.box_height for tr in lost]),
-            )  # fmt: skip
-            d3 = pose3d_distance(det.j3d[unmatched], np.stack([tr.raw_3d for tr in lost]))
+            d2, d3 = self._pose_distances(det, unmatched, lost, t_us)
             cost = app + opt.reid_pose_3d * d3 + opt.reid_pose_2d * d2
             gate = opt.reid_gate_2d + opt.reid_gate_growth * dt
             bad = (app > opt.reid_max_appearance) | (d2 > gate[None]) | (cost > opt.reid_max_cost)
@@ -445,6 +429,20 @@ class Tracker:
                 self._revive(lost[k], reinit=True)
             unmatched = unmatched[um]
         return det_for, unmatched
+
+    @staticmethod
+    def _pose_distances(
+        det: _Detections, rows: np.ndarray, tracks: list[_Track], t_us: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """2D and 3D pose dissimilarities (len(rows), len(tracks)) of the detections at rows
+        against the tracks (their 2D moved on to t_us)."""
+        return pose_distances(
+            det.j2d[rows], det.conf[rows],
+            np.stack([tr.predicted_2d(t_us) for tr in tracks]),
+            np.stack([tr.conf for tr in tracks]),
+            np.array([tr.box_height for tr in tracks]),
+            det.j3d[rows], np.stack([tr.raw_3d for tr in tracks]),
+        )  # fmt: skip
 
     def _lifecycle(self, det_for: dict[int, int], unmatched: np.ndarray, t_us: int) -> list[_Track]:
         """Unseen tracks become lost (a tentative one only while it could still be
