@@ -273,8 +273,8 @@ class _Detections:
     """One frame's detections as Stage III uses them (N kept people, J joints): index (N,)
     into the frame's FramePoses; j2d (N, J, 2) px (0 where not finite) and conf (N, J) (0
     there); j3d (N, J, 3) root-relative m (0 where not finite), fin3 (N, J); boxes (N, 4);
-    scores (N,); hists (N, 30, 30) torso appearance; j2d_or_nan / j3d_or_nan: the filters'
-    inputs (NaN where missing: held)."""
+    scores (N,); hists (N, 30, 30) torso appearance, has_hist (N,) whether it saw any
+    pixel; j2d_or_nan / j3d_or_nan: the filters' inputs (NaN where missing: held)."""
 
     index: np.ndarray
     j2d: np.ndarray
@@ -286,6 +286,7 @@ class _Detections:
     hists: np.ndarray
     j2d_or_nan: np.ndarray
     j3d_or_nan: np.ndarray
+    has_hist: np.ndarray
 
     @property
     def size(self) -> int:
@@ -304,6 +305,7 @@ class _Detections:
         j3d = np.where(fin3[..., None], raw3, 0.0)
         boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
         tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
+        hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
         return cls(
             index=np.flatnonzero(keep),
             j2d=j2d,
@@ -312,9 +314,10 @@ class _Detections:
             fin3=fin3,
             boxes=boxes,
             scores=poses.scores[keep].astype(np.float64),
-            hists=appearance_histograms(frame_bgr, tb, opt.appearance_smoothing),
+            hists=hists,
             j2d_or_nan=np.where(np.isfinite(raw2), raw2, np.nan),
             j3d_or_nan=np.where(fin3[..., None], raw3, np.nan),
+            has_hist=hists.sum(axis=(1, 2)) > 0,
         )
 
 
@@ -473,14 +476,26 @@ class Tracker:
         first bone_frames frames, activation and id; then the 1€ filters of all seen tracks'
         2D and 3D input in one vectorised step."""
         opt = self.options
-        for tr in seen:
-            d = det_for[id(tr)]
-            if tr.hits > 0 and t_us > tr.last_us:
-                both = (tr.conf >= 0.3) & (det.conf[d] >= 0.3)
-                if both.sum() >= 3:
-                    shift = (det.j2d[d][both] - tr.raw_2d[both]).mean(axis=0)
-                    v = shift / ((t_us - tr.last_us) * 1e-6)
-                    tr.velocity = 0.5 * tr.velocity + 0.5 * v
+        if not seen:
+            return
+        rows = np.array([det_for[id(tr)] for tr in seen])
+        # 2D velocity (px/s of the joints seen in both frames, at least 3), all tracks at once.
+        dt = np.array([(t_us - tr.last_us) * 1e-6 for tr in seen])
+        both = (np.stack([tr.conf for tr in seen]) >= 0.3) & (det.conf[rows] >= 0.3)
+        n = both.sum(axis=1)
+        moved = np.where(both[..., None], det.j2d[rows] - np.stack([tr.raw_2d for tr in seen]), 0)
+        shift = moved.sum(axis=1) / np.maximum(n, 1)[:, None]
+        had = np.array([tr.hits > 0 for tr in seen]) & (dt > 0) & (n >= 3)
+        v = shift / np.where(had, dt, 1.0)[:, None]
+        # Bone lengths of the tracks still learning them, all at once.
+        par = np.maximum(_PARENT_ARR, 0)
+        j3d, fin3 = det.j3d[rows], det.fin3[rows]
+        bones = np.linalg.norm(j3d - j3d[:, par], axis=2)
+        bone_ok = fin3 & fin3[:, par] & (_PARENT_ARR >= 0)
+        for k, tr in enumerate(seen):
+            d = int(rows[k])
+            if had[k]:
+                tr.velocity = 0.5 * tr.velocity + 0.5 * v[k]
             tr.last_us = t_us
             tr.detection = int(det.index[d])
             tr.hits += 1
@@ -489,27 +504,22 @@ class Tracker:
             tr.finite_3d, tr.box, tr.score = det.fin3[d], det.boxes[d], float(det.scores[d])
             if (t_us - tr.appearance_us) * 1e-6 >= opt.appearance_refresh_s:
                 tr.appearance_us, tr.appearance_n = t_us, 0
-            if tr.appearance_n < opt.appearance_frames and det.hists[d].sum() > 0:
-                k = tr.appearance_n
-                tr.appearance = (tr.appearance * k + det.hists[d]) / (k + 1) if k else det.hists[d]
+            if tr.appearance_n < opt.appearance_frames and det.has_hist[d]:
+                a = tr.appearance_n
+                tr.appearance = (tr.appearance * a + det.hists[d]) / (a + 1) if a else det.hists[d]
                 tr.appearance_n += 1
             if tr.frames <= opt.bone_frames:
-                par = np.maximum(_PARENT_ARR, 0)
-                bones = np.linalg.norm(det.j3d[d] - det.j3d[d][par], axis=1)
-                ok = det.fin3[d] & det.fin3[d][par] & (_PARENT_ARR >= 0)
-                tr.bone_sum += np.where(ok, bones, 0.0)
-                tr.bone_count += ok
+                tr.bone_sum += np.where(bone_ok[k], bones[k], 0.0)
+                tr.bone_count += bone_ok[k]
             if tr.state == TENTATIVE and (tr.hits >= opt.min_hits or self._frames == 0):
                 tr.state = ACTIVE
             if tr.state == ACTIVE and tr.id is None:
                 tr.id = self._new_id()
-        if seen:
-            rows = np.array([det_for[id(tr)] for tr in seen])
-            t_s = t_us * 1e-6
-            in_2d = filter_many([tr.f2d for tr in seen], det.j2d_or_nan[rows], t_s)
-            in_3d = filter_many([tr.f3d for tr in seen], det.j3d_or_nan[rows], t_s)
-            for k, tr in enumerate(seen):
-                tr.in_2d, tr.in_3d = in_2d[k], in_3d[k]
+        t_s = t_us * 1e-6
+        in_2d = filter_many([tr.f2d for tr in seen], det.j2d_or_nan[rows], t_s)
+        in_3d = filter_many([tr.f3d for tr in seen], det.j3d_or_nan[rows], t_s)
+        for k, tr in enumerate(seen):
+            tr.in_2d, tr.in_3d = in_2d[k], in_3d[k]
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
