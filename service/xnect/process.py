@@ -25,6 +25,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
+from xnect.files import atomic_text
 from xnect.media import InputError, iter_frames, probe
 from xnect.pipeline.schedule import PersonStream, ScheduleOptions
 from xnect.wire import FrameResult, GroundPlane
@@ -216,7 +217,7 @@ def main(args: argparse.Namespace) -> int:
         with ExitStack() as stack:
             check_output(args.out, args.format)
             if args.out is not None and args.format == "jsonl":
-                out: IO[str] = stack.enter_context(_atomic_text(Path(args.out)))
+                out: IO[str] = stack.enter_context(atomic_text(Path(args.out)))
             else:
                 out = sys.stdout
             return run(args, out)
@@ -226,23 +227,3 @@ def main(args: argparse.Namespace) -> int:
     except (BuildError, FetchError, ManifestError) as exc:
         print(f"xnect process: models: {exc}", file=sys.stderr)
         return 1
-
-
-class _atomic_text:  # noqa: N801 - used as a context manager
-    """Write to PATH.partial and rename onto PATH only when the block succeeds."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.tmp = path.with_name(path.name + ".partial")
-
-    def __enter__(self) -> IO[str]:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.fh = self.tmp.open("w", encoding="utf-8")
-        return self.fh
-
-    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        self.fh.close()
-        if exc_type is None:
-            self.tmp.replace(self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)

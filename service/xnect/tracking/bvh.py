@@ -31,6 +31,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from xnect.files import atomic_text
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from xnect.tracking.kinematics import euler_angles
 from xnect.tracking.tracker import TrackedPerson
@@ -185,9 +186,8 @@ def write_bvh(
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    with atomic_text(path) as fh:
+        fh.write(text)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional
 
+from xnect.files import atomic_path
 from xnect.pipeline.association import px_to_cell, stage2_input
 from xnect.skeleton import NUM_JOINTS
 from xnect.training.data import Augment, Sample
@@ -192,21 +193,17 @@ class Trainer:
         return self.out_dir / CHECKPOINT
 
     def save(self) -> Path:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(
-            {
-                "stage1": self.stage1.state_dict(),
-                "stage2": self.stage2.state_dict(),
-                "opt": self.opt.state_dict(),
-                "step": self.step,
-                "history": self.history,
-                "rng": self.rng.bit_generator.state,
-                "config": json.dumps(asdict(self.config)),
-            },
-            tmp,
-        )
-        tmp.replace(self.checkpoint_path)
+        state = {
+            "stage1": self.stage1.state_dict(),
+            "stage2": self.stage2.state_dict(),
+            "opt": self.opt.state_dict(),
+            "step": self.step,
+            "history": self.history,
+            "rng": self.rng.bit_generator.state,
+            "config": json.dumps(asdict(self.config)),
+        }
+        with atomic_path(self.checkpoint_path) as tmp:
+            torch.save(state, tmp)
         return self.checkpoint_path
 
     def load(self) -> bool:

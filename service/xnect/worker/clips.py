@@ -27,6 +27,7 @@ from typing import IO, Any
 import cv2
 import numpy as np
 
+from xnect.files import PARTIAL, atomic_path, durable_replace
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import PoseEstimator, StageTimings
 from xnect.security import new_token
@@ -40,7 +41,6 @@ log = logging.getLogger("xnect.clips")
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
 BVH_ZIP_NAME = "result_bvh.zip"
-PARTIAL = ".partial"
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS clips (
@@ -271,17 +271,6 @@ class ClipStore:
         return cur.rowcount > 0
 
 
-def _fsync_replace(tmp: Path, final: Path) -> None:
-    with tmp.open("rb") as fh:
-        os.fsync(fh.fileno())
-    tmp.replace(final)
-    dir_fd = os.open(str(final.parent), os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
 def write_bvh_zip(history: list[list[Any]], fps: float, out: Path) -> int:
     """One BVH per person id (Stage III's writer) zipped into `out` (written atomically).
     Returns the number of BVH files."""
@@ -289,11 +278,12 @@ def write_bvh_zip(history: list[list[Any]], fps: float, out: Path) -> int:
 
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         paths = list(write_bvh(history, fps, Path(tmp)).values())
-        part = out.with_name(out.name + PARTIAL)
-        with zipfile.ZipFile(part, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with (
+            atomic_path(out, durable=True) as part,
+            zipfile.ZipFile(part, "w", compression=zipfile.ZIP_DEFLATED) as zf,
+        ):
             for p in sorted(paths):
                 zf.write(p, arcname=Path(p).name)
-        _fsync_replace(part, out)
         return len(paths)
 
 
@@ -458,7 +448,7 @@ class ClipRunner:
         self.current = None
         if any(run.history):
             write_bvh_zip(run.history, run.fps, folder / BVH_ZIP_NAME)
-        _fsync_replace(folder / (JSONL_NAME + PARTIAL), folder / JSONL_NAME)
+        durable_replace(folder / (JSONL_NAME + PARTIAL), folder / JSONL_NAME)
         self.store.finish(run.row.id, run.index, self._fps(run), len(run.ids))
         log.info(
             "clip done", extra={"clip": run.row.id, "frames": run.index, "fps": self._fps(run)}

@@ -14,6 +14,7 @@ from starlette.requests import HTTPConnection
 
 from xnect.api.deps import CLIP_TOKEN_HEADER, ApiKey, ServicesDep, token_of
 from xnect.api.services import Services
+from xnect.files import PARTIAL
 from xnect.security import same_secret
 from xnect.wire import (
     CameraIn,
@@ -29,7 +30,6 @@ from xnect.worker.clips import (
     BVH_ZIP_NAME,
     INPUT_NAME,
     JSONL_NAME,
-    PARTIAL,
     ClipError,
     ClipRow,
     bvh_payload,
