@@ -20,7 +20,6 @@ import onnxruntime as ort
 import pytest
 from xnect.pipeline.movenet import letterbox_geometry, letterbox_image
 from xnect_models.convert.tfjs import (
-    MOVENET_HEADS,
     UnsupportedOpError,
     convert_tfjs,
     read_weights,
@@ -186,28 +185,6 @@ def test_graph_cut_before_decoding_matches_tfjs(movenet_json: Path, tmp_path: Pa
     assert max(diffs.values()) <= MOVENET_TOLERANCE
     (center,) = sess.run([f"{heads[0]}:0"], {"input:0": x})
     assert center.shape == (1, x.shape[1] // 4, x.shape[2] // 4, 1)
-
-
-def test_batch_split_gives_a_dynamic_batch_equal_to_single_images(
-    movenet_json: Path, movenet_onnx: Path, tmp_path: Path
-) -> None:
-    dst = tmp_path / "batched.onnx"
-    convert_tfjs(movenet_json, dst, batch_split=MOVENET_HEADS)
-    batched = ort.InferenceSession(str(dst), providers=["CPUExecutionProvider"])
-    single = ort.InferenceSession(str(movenet_onnx), providers=["CPUExecutionProvider"])
-    assert batched.get_inputs()[0].shape == ["batch", "height", "width", 3]
-    assert batched.get_outputs()[0].shape == ["batch", 6, 56]
-    frames = [_frame(f"coco/{n}") for n in ("000000196141.jpg", "000000197388.jpg")]
-    frames.append(np.zeros_like(frames[0]))
-    size = (640, 400)
-    xs = [letterbox_image(cv2.resize(f, size), letterbox_geometry(*size, 256)) for f in frames]
-    (got,) = batched.run(["Identity:0"], {"input:0": np.concatenate(xs)})
-    ref = np.concatenate([single.run(["Identity:0"], {"input:0": x})[0] for x in xs])
-    assert got.shape == (3, 6, 56)
-    assert (ref[:2, :, 55] > 0.2).any() and not (ref[2, :, 55] > 0.2).any()
-    np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="also reads"):
-        convert_tfjs(movenet_json, tmp_path / "bad.onnx", batch_split=MOVENET_HEADS[:-1])
 
 
 @pytest.mark.parametrize(

@@ -28,7 +28,7 @@ from xnect.pipeline.movenet import (
     letterbox_image,
     normalised_to_frame,
 )
-from xnect_models.convert.tfjs import MOVENET_HEADS, convert_tfjs
+from xnect_models.convert.tfjs import convert_tfjs
 
 SHARED_DATA = Path(
     os.environ.get("XNECT_SHARED_DATA")
@@ -91,16 +91,6 @@ def session(movenet_json: Path, tmp_path_factory: pytest.TempPathFactory) -> ort
     """The converted batch-1 model (the graph as published)."""
     dst = tmp_path_factory.mktemp("onnx") / "movenet_multipose.onnx"
     convert_tfjs(movenet_json, dst)
-    return _session(dst)
-
-
-@pytest.fixture(scope="module")
-def batched_session(
-    movenet_json: Path, tmp_path_factory: pytest.TempPathFactory
-) -> ort.InferenceSession:
-    """The converted model with a dynamic batch (decoding looped per item)."""
-    dst = tmp_path_factory.mktemp("onnx") / "movenet_multipose_batched.onnx"
-    convert_tfjs(movenet_json, dst, batch_split=MOVENET_HEADS)
     return _session(dst)
 
 
@@ -340,26 +330,6 @@ def test_black_frames_of_any_size_have_nobody(
     people = MoveNetMultiPose(session).detect(np.zeros((h, w, 3), np.uint8))
     assert len(people) == 0
     assert people.keypoints.shape == (0, 17, 2)
-
-
-@pytest.mark.parametrize("batched", [False, True])
-def test_detect_batch_equals_detect_per_frame(
-    session: ort.InferenceSession, batched_session: ort.InferenceSession, batched: bool
-) -> None:
-    detector = MoveNetMultiPose(batched_session if batched else session)
-    assert detector.batched == batched
-    per_frame = MoveNetMultiPose(session)
-    coco = [_read(f"coco/{n}") for n in ("000000040083.jpg", "000000196141.jpg")]
-    # Two frames share one input size (one batched call), two others have their own.
-    frames = [coco[0], coco[1], cv2.resize(coco[0], (640, 429)), np.zeros((50, 80, 3), np.uint8)]
-    batch = detector.detect_batch(frames)
-    assert len(batch) == len(frames)
-    for f, got in zip(frames, batch, strict=True):
-        ref = per_frame.detect(f)
-        assert len(got) == len(ref)
-        np.testing.assert_allclose(got.keypoints, ref.keypoints, atol=1e-3)
-        np.testing.assert_allclose(got.person_scores, ref.person_scores, atol=1e-5)
-    assert len(batch[0]) >= 2 and len(batch[3]) == 0
 
 
 def test_constructor_rejects_bad_arguments(session: ort.InferenceSession) -> None:

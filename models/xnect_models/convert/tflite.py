@@ -14,7 +14,6 @@ names and layouts, with the batch dimension dynamic.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,8 @@ import onnx
 import tflite
 from onnx import TensorProto, helper, numpy_helper
 from tflite.utils import BUILTIN_OPCODE2NAME
+
+from xnect_models.cache import atomic_path
 
 # BlazePose landmark outputs that the pipeline uses: ld_3d, pose flag, world landmarks.
 LANDMARK_OUTPUTS = ("Identity", "Identity_1", "Identity_4")
@@ -592,10 +593,5 @@ def convert_tflite(src: Path, dst: Path, outputs: Sequence[str] | None = None) -
     """
     src, dst = Path(src), Path(dst)
     model = tflite_to_onnx(src.read_bytes(), graph_name=src.stem, outputs=outputs)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(dst) as tmp:
         onnx.save(model, str(tmp))
-        tmp.replace(dst)
-    finally:
-        tmp.unlink(missing_ok=True)

@@ -3,9 +3,8 @@
 The ONNX model is the TFJS graph converted by ``xnect_models.convert.tfjs`` including
 MoveNet's own decoding: input ``input:0`` int32 RGB (1, H, W, 3) with H, W multiples of 32,
 output ``Identity:0`` (1, 6, 56) = 6 people × (17 × (y, x, score), ymin, xmin, ymax, xmax,
-person score), normalised to [0, 1] of the input. The graph's decoding is written for batch 1;
-converted with ``batch_split=MOVENET_HEADS`` the model takes (N, H, W, 3) and gives (N, 6, 56)
-(backbone batched, decoding looped inside the graph), and ``detect_batch`` uses that.
+person score), normalised to [0, 1] of the input. The graph's decoding is written for batch 1:
+one frame per call.
 
 Pre-processing is a letterbox: BGR→RGB, resize keeping the aspect ratio so that the long side
 is ``long_side`` px, pad right/bottom with zeros to multiples of 32. ``Letterbox`` maps the
@@ -15,7 +14,6 @@ model's normalised coordinates back to frame pixels.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -235,11 +233,6 @@ class MoveNetMultiPose:
         self._input = inputs[0].name
         self._output = outputs[0].name
 
-    @property
-    def batched(self) -> bool:
-        """Whether the session takes a dynamic batch (converted with ``batch_split``)."""
-        return not isinstance(self.session.get_inputs()[0].shape[0], int)
-
     def run_raw(
         self, frame_bgr: np.ndarray, long_side: int | None = None
     ) -> tuple[np.ndarray, Letterbox]:
@@ -265,25 +258,3 @@ class MoveNetMultiPose:
         raw, box = self.run_raw(frame_bgr, long_side)
         score = self.min_person_score if min_person_score is None else min_person_score
         return decode_output(raw, box, score)
-
-    def detect_batch(self, frames_bgr: Sequence[np.ndarray]) -> list[MoveNetPeople]:
-        """``detect`` for each frame. With a dynamic-batch session, frames whose model inputs
-        have the same size go through one ONNX call; otherwise one call per frame."""
-        if not self.batched:
-            return [self.detect(f) for f in frames_bgr]
-        for i, f in enumerate(frames_bgr):
-            if f.ndim != 3:
-                raise ValueError(
-                    f"frames[{i}]: expected a (H, W, 3) uint8 BGR image, got {f.shape}"
-                )
-        boxes = [letterbox_geometry(f.shape[1], f.shape[0], self.long_side) for f in frames_bgr]
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, box in enumerate(boxes):
-            groups.setdefault((box.input_height, box.input_width), []).append(i)
-        out: list[MoveNetPeople | None] = [None] * len(boxes)
-        for idx in groups.values():
-            x = np.concatenate([letterbox_image(frames_bgr[i], boxes[i]) for i in idx])
-            (raw,) = self.session.run([self._output], {self._input: x})
-            for k, i in enumerate(idx):
-                out[i] = decode_output(np.asarray(raw)[k], boxes[i], self.min_person_score)
-        return [p for p in out if p is not None]
