@@ -507,6 +507,91 @@ def _fetch_all(
     return files
 
 
+class _StepError(Exception):
+    """A build step of one model failed; the message is that model's one-line error."""
+
+
+def _one_line(e: Exception) -> str:
+    return f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+
+
+def _convert_candidate(spec: ModelSpec, src: Path, candidate: Path, log: Log) -> float:
+    """Convert ``src`` into ``candidate``; the seconds it took."""
+    log(f"{spec.name}: converting {src.name} ({spec.converter})")
+    t0 = time.perf_counter()
+    try:
+        _convert(spec, src, candidate)
+    except Exception as e:  # converter errors of any kind fail this model only
+        raise _StepError(f"{spec.name}: conversion failed: {_one_line(e)}") from e
+    return time.perf_counter() - t0
+
+
+def _verify_candidate(
+    spec: ModelSpec,
+    src: Path,
+    candidate: Path,
+    images: Sequence[VerificationImage],
+    cache: Path,
+    log: Log,
+) -> tuple[dict[str, float], dict[str, float], list[str], VerificationRecord]:
+    """Run the candidate and the original runtime on the images: the differences per output,
+    their tolerances, the failures (empty: verified) and the record of it all."""
+    inputs = model_inputs(spec.inputs, images)
+    log(
+        f"{spec.name}: verifying against {_reference_name(spec.converter)} on "
+        f"{len(inputs)} images ({', '.join(im.name for im in images)})"
+    )
+    tv = time.perf_counter()
+    try:
+        diffs = _compare(spec, src, candidate, inputs, cache)
+    except ImportError as e:
+        raise _StepError(
+            f"{spec.name}: verification could not run: the reference runtime is not "
+            f"installed ({e}); reinstall the project, which depends on it: pip install -e ."
+        ) from e
+    except Exception as e:
+        raise _StepError(f"{spec.name}: verification could not run: {_one_line(e)}") from e
+    verify_s = time.perf_counter() - tv
+    tol, failures = judge(diffs, spec)
+    verification = VerificationRecord(
+        reference=_reference_name(spec.converter),
+        images=tuple(
+            ImageRecord(
+                im.name,
+                im.source,
+                im.sha256,
+                None if spec.inputs == "frames" else im.person_box,
+                tuple(int(s) for s in x.shape),
+            )
+            for im, x in zip(images, inputs, strict=True)
+        ),
+        max_abs_diff={k: float(v) for k, v in diffs.items()},
+        tolerance=tol,
+        passed=not failures,
+        seconds=round(verify_s, 3),
+    )
+    return dict(diffs), tol, failures, verification
+
+
+def _record(
+    spec: ModelSpec, pins: Pins, final: Path, verification: VerificationRecord, t0: float
+) -> ModelRecord:
+    """The manifest entry of a model just moved into place at ``final``."""
+    return ModelRecord(
+        name=spec.name,
+        onnx=final.name,
+        onnx_sha256=sha256_file(final),
+        onnx_bytes=final.stat().st_size,
+        source=pins.source_record(spec.package, spec.file),
+        converter=spec.converter,
+        converter_version=converter_version(spec.converter),
+        verification=verification,
+        built_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        build_seconds=round(time.perf_counter() - t0, 3),
+        extra_sources=tuple(pins.source_record(spec.package, f) for f in spec.needs),
+    )
+
+
 def _build_one(
     spec: ModelSpec,
     pins: Pins,
@@ -515,6 +600,7 @@ def _build_one(
     cache: Path,
     log: Log,
 ) -> ModelResult:
+    """Convert, verify, then keep (or reject) one model: its result."""
     t0 = time.perf_counter()
     src = files[(spec.package, spec.file)]
     mdir = models_dir(cache)
@@ -523,57 +609,9 @@ def _build_one(
     candidate = mdir / f".{spec.name}.candidate.onnx"
     rejected = mdir / f"{spec.name}.rejected.onnx"
     try:
-        log(f"{spec.name}: converting {src.name} ({spec.converter})")
-        try:
-            _convert(spec, src, candidate)
-            convert_s = time.perf_counter() - t0
-        except Exception as e:  # converter errors of any kind fail this model only
-            return ModelResult(
-                spec.name,
-                "failed",
-                error=f"{spec.name}: conversion failed: {type(e).__name__}: "
-                f"{str(e).splitlines()[0] if str(e) else ''}",
-            )
-        inputs = model_inputs(spec.inputs, images)
-        log(
-            f"{spec.name}: verifying against {_reference_name(spec.converter)} on "
-            f"{len(inputs)} images ({', '.join(im.name for im in images)})"
-        )
-        tv = time.perf_counter()
-        try:
-            diffs = _compare(spec, src, candidate, inputs, cache)
-        except ImportError as e:
-            return ModelResult(
-                spec.name,
-                "failed",
-                error=f"{spec.name}: verification could not run: the reference runtime is not "
-                f"installed ({e}); reinstall the project, which depends on it: pip install -e .",
-            )
-        except Exception as e:
-            return ModelResult(
-                spec.name,
-                "failed",
-                error=f"{spec.name}: verification could not run: "
-                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}",
-            )
-        verify_s = time.perf_counter() - tv
-        tol, failures = judge(diffs, spec)
-        verification = VerificationRecord(
-            reference=_reference_name(spec.converter),
-            images=tuple(
-                ImageRecord(
-                    im.name,
-                    im.source,
-                    im.sha256,
-                    None if spec.inputs == "frames" else im.person_box,
-                    tuple(int(s) for s in x.shape),
-                )
-                for im, x in zip(images, inputs, strict=True)
-            ),
-            max_abs_diff={k: float(v) for k, v in diffs.items()},
-            tolerance=tol,
-            passed=not failures,
-            seconds=round(verify_s, 3),
+        convert_s = _convert_candidate(spec, src, candidate, log)
+        diffs, tol, failures, verification = _verify_candidate(
+            spec, src, candidate, images, cache, log
         )
         if failures:
             candidate.replace(rejected)
@@ -585,29 +623,17 @@ def _build_one(
                 f"(rejected model kept at {rejected})",
             )
         rejected.unlink(missing_ok=True)
-        onnx_sha = sha256_file(candidate)
-        size = candidate.stat().st_size
         candidate.replace(final)
-        record = ModelRecord(
-            name=spec.name,
-            onnx=final.name,
-            onnx_sha256=onnx_sha,
-            onnx_bytes=size,
-            source=pins.source_record(spec.package, spec.file),
-            converter=spec.converter,
-            converter_version=converter_version(spec.converter),
-            verification=verification,
-            built_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-            build_seconds=round(time.perf_counter() - t0, 3),
-            extra_sources=tuple(pins.source_record(spec.package, f) for f in spec.needs),
-        )
+        record = _record(spec, pins, final, verification, t0)
         worst = max(diffs, key=lambda k: diffs[k] / tol[k] if tol[k] > 0 else np.inf)
         log(
             f"{spec.name}: verified (largest diff {diffs[worst]:.3g} on {worst}, tolerance "
-            f"{tol[worst]:.3g}); saved {final.name} ({size / 1e6:.1f} MB; converted in "
-            f"{convert_s:.1f} s, verified in {verify_s:.1f} s)"
+            f"{tol[worst]:.3g}); saved {final.name} ({record.onnx_bytes / 1e6:.1f} MB; "
+            f"converted in {convert_s:.1f} s, verified in {verification.seconds:.1f} s)"
         )
         return ModelResult(spec.name, "built", record=record)
+    except _StepError as e:
+        return ModelResult(spec.name, "failed", error=str(e))
     finally:
         candidate.unlink(missing_ok=True)
         candidate.with_name(candidate.name + ".tmp").unlink(missing_ok=True)

@@ -256,6 +256,22 @@ def test_verification_failure_fails_that_model(built: Path, pins: Pins, tmp_path
         model_path(LITE, cache)
 
 
+def test_conversion_failure_fails_that_model_in_one_line(
+    built: Path, pins: Pins, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import xnect_models.build as build
+
+    def broken(spec: object, src: Path, dst: Path) -> None:
+        raise RuntimeError("op Foo is not supported\nsecond line")
+
+    cache = _seed(built, tmp_path, pins, ["scikit-image", "mediapipe-pose"])
+    monkeypatch.setattr(build, "_convert", broken)
+    (res,) = build_models(cache, [LITE], pins=pins, env=OFFLINE_ENV).results
+    assert res.status == "failed"
+    assert res.error == f"{LITE}: conversion failed: RuntimeError: op Foo is not supported"
+    assert not list(models_dir(cache).glob(f".{LITE}.candidate*"))  # nothing half-built left
+
+
 def test_tampered_package_in_a_cache_copy_fails_with_one_line(
     built: Path, pins: Pins, tmp_path: Path
 ) -> None:
