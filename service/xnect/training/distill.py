@@ -21,27 +21,20 @@ from typing import Any
 import cv2
 import numpy as np
 
+from xnect.media import IMAGE_SUFFIXES, Frame
 from xnect.pipeline.types import FramePoses, PoseEstimator
 from xnect.skeleton import JOINT_NAMES, LIMB_INDEX
 from xnect.training.data import Augment, Sample, teacher_to_sample
 from xnect.training.joints import JointTree, skeleton_index
 
-VIDEO_SUFFIXES = {".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v"}
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp"}
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One frame to label: source file, frame index in it, BGR uint8 image (H, W, 3)."""
-
-    source: str
-    index: int
-    image: np.ndarray
+VIDEO_SUFFIXES = frozenset({".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v"})
 
 
 def collect_frames(folder: Path, per_video: int = 60, max_side: int = 0) -> list[Frame]:
     """Frames from every video (``per_video`` evenly spaced frames) and image in ``folder``
-    (sorted, not recursive; a single file works too). ``max_side`` > 0 downsizes larger frames."""
+    (sorted, not recursive; a single file works too), as ``xnect.media.Frame`` (source: the
+    file name; index: the frame in it; timestamp_us: its time in the video, 0 for a photo).
+    ``max_side`` > 0 downsizes larger frames."""
     folder = Path(folder)
     files = [folder] if folder.is_file() else sorted(p for p in folder.iterdir() if p.is_file())
     out: list[Frame] = []
@@ -50,10 +43,11 @@ def collect_frames(folder: Path, per_video: int = 60, max_side: int = 0) -> list
         if suffix in IMAGE_SUFFIXES:
             img = cv2.imread(str(path))
             if img is not None:
-                out.append(Frame(path.name, 0, _shrink(img, max_side)))
+                out.append(Frame(0, 0, _shrink(img, max_side), path.name))
         elif suffix in VIDEO_SUFFIXES:
             cap = cv2.VideoCapture(str(path))
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
             want = set(np.linspace(0, max(n - 1, 0), min(per_video, n)).round().astype(int))
             i = 0
             while want:
@@ -61,7 +55,8 @@ def collect_frames(folder: Path, per_video: int = 60, max_side: int = 0) -> list
                 if not ok:
                     break
                 if i in want:
-                    out.append(Frame(path.name, i, _shrink(img, max_side)))
+                    t_us = round(i * 1e6 / fps)
+                    out.append(Frame(i, t_us, _shrink(img, max_side), path.name))
                     want.discard(i)
                 i += 1
             cap.release()
