@@ -28,7 +28,7 @@ from pydantic import ValidationError
 from xnect.files import atomic_text
 from xnect.media import InputError, iter_frames, probe
 from xnect.pipeline.schedule import PersonStream, ScheduleOptions
-from xnect.wire import FrameResult, GroundPlane
+from xnect.wire import FrameResult, GroundPlane, Intrinsics
 
 if TYPE_CHECKING:
     from xnect.media import Frame
@@ -36,17 +36,17 @@ if TYPE_CHECKING:
     from xnect.worker.stage3 import SessionTracker
 
 
-def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
-    """'fx,fy,cx,cy' (pixels) to a tuple; raises InputError with what was expected."""
+def parse_intrinsics(text: str | None) -> Intrinsics | None:
+    """'fx,fy,cx,cy' (pixels) to Intrinsics (``Intrinsics.parse``); InputError with what was
+    expected."""
     if text is None:
         return None
     try:
-        fx, fy, cx, cy = (float(p) for p in text.split(","))
-    except ValueError:
-        fx = fy = cx = cy = -1.0
-    if fx <= 0 or fy <= 0:
-        raise InputError(f"--intrinsics: expected fx,fy,cx,cy in pixels (fx, fy > 0), got {text!r}")
-    return fx, fy, cx, cy
+        return Intrinsics.parse(text)
+    except ValueError as exc:  # pydantic's ValidationError included (NaN, inf, fx ≤ 0)
+        raise InputError(
+            f"--intrinsics: expected finite fx,fy,cx,cy in pixels (fx, fy > 0), got {text!r}"
+        ) from exc
 
 
 def parse_ground_plane(text: str | None) -> GroundPlane | None:
@@ -95,20 +95,18 @@ def frame_results(
 
 
 def stage3_tracker(
-    intrinsics: tuple[float, float, float, float] | None,
+    intrinsics: Intrinsics | None,
     size: tuple[int, int],
     fov_deg: float,
     ground: GroundPlane | None = None,
 ) -> SessionTracker:
     """The worker's Stage III tracker for a w × h video (intrinsics in px, else a horizontal
     field of view of fov_deg degrees; the floor given, else found)."""
-    from xnect.wire import CameraIn, Intrinsics, SessionOptions
+    from xnect.wire import CameraIn, SessionOptions
     from xnect.worker.stage3 import make_tracker, resolve_camera
 
     w, h = size
-    k = None if intrinsics is None else Intrinsics(fx=intrinsics[0], fy=intrinsics[1],
-                                                   cx=intrinsics[2], cy=intrinsics[3])  # fmt: skip
-    camera = resolve_camera(CameraIn(width=w, height=h, intrinsics=k), fov_deg)
+    camera = resolve_camera(CameraIn(width=w, height=h, intrinsics=intrinsics), fov_deg)
     return make_tracker(camera, ground, SessionOptions())
 
 

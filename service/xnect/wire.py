@@ -171,6 +171,16 @@ class Intrinsics(BaseModel):
     cx: float
     cy: float
 
+    @classmethod
+    def parse(cls, text: str) -> Intrinsics:
+        """'fx,fy,cx,cy' (pixels: ``xnect process --intrinsics``, the clip upload's
+        ``intrinsics``) → Intrinsics; ValueError (pydantic's included) if not four finite
+        numbers with fx, fy > 0."""
+        vals = [float(v) for v in text.split(",")]
+        if len(vals) != 4:
+            raise ValueError(f"expected 4 numbers, got {len(vals)}")
+        return cls.model_validate(dict(zip(("fx", "fy", "cx", "cy"), vals, strict=True)))
+
 
 class CameraIn(BaseModel):
     """The session's camera. Give `intrinsics` or a horizontal `fov_deg`, or neither (the

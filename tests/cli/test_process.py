@@ -178,12 +178,13 @@ def test_corrupt_input_is_a_clear_error(
     assert not out.exists()  # nothing half-written
 
 
-def test_bad_intrinsics(model_cache: Path | None, shared_data: Path) -> None:
+@pytest.mark.parametrize("text", ["1,2,3", "nan,1000,320,240", "inf,inf,1,1", "0,1,2,3"])
+def test_bad_intrinsics(model_cache: Path | None, shared_data: Path, text: str) -> None:
     proc = run_xnect(
         "process",
         str(shared_data / "coco" / "000000000785.jpg"),
         "--intrinsics",
-        "1,2,3",
+        text,
         model_cache=model_cache,
     )
     assert proc.returncode == 2

@@ -38,8 +38,10 @@ def test_default_field_of_view_and_projection() -> None:
 def test_intrinsics_text_and_errors() -> None:
     cam = Camera.from_intrinsics("1145.0,1143.8,512.5,515.4")
     assert (cam.fx, cam.fy, cam.cx, cam.cy) == (1145.0, 1143.8, 512.5, 515.4)
-    with pytest.raises(ValueError, match="intrinsics: expected 'fx,fy,cx,cy'"):
+    with pytest.raises(ValueError, match="expected 4 numbers"):
         Camera.from_intrinsics("1,2,3")
+    with pytest.raises(ValueError, match="finite"):
+        Camera.from_intrinsics("nan,1000,320,240")
     with pytest.raises(ValueError, match=r"Camera\.fx"):
         Camera(-1.0, 1.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="camera_height"):

@@ -137,15 +137,12 @@ class Camera:
     def from_intrinsics(
         cls, text: str, width: int = 0, height: int = 0, ground: GroundPlane | None = None
     ) -> Camera:
-        """'fx,fy,cx,cy' (the CLI's --intrinsics) → Camera."""
-        parts = text.split(",")
-        try:
-            vals = [float(v) for v in parts]
-        except ValueError:
-            vals = []
-        if len(vals) != 4:
-            raise ValueError(f"intrinsics: expected 'fx,fy,cx,cy' (4 numbers), got {text!r}")
-        return cls(vals[0], vals[1], vals[2], vals[3], width, height, ground)
+        """'fx,fy,cx,cy' (the CLI's --intrinsics, parsed by ``xnect.wire.Intrinsics.parse``)
+        → Camera; ValueError if malformed."""
+        from xnect.wire import Intrinsics
+
+        k = Intrinsics.parse(text)
+        return cls(k.fx, k.fy, k.cx, k.cy, width, height, ground)
 
     def with_size(self, width: int, height: int) -> Camera:
         return Camera(self.fx, self.fy, self.cx, self.cy, width, height, self.ground)

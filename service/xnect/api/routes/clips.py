@@ -85,8 +85,7 @@ def _camera_of(
     if intrinsics is None:
         return None, fov_deg
     try:
-        fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
-        return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy), fov_deg
+        return Intrinsics.parse(intrinsics), fov_deg
     except ValueError as exc:  # pydantic's ValidationError included (NaN, inf, fx ≤ 0)
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
