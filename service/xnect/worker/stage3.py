@@ -58,15 +58,18 @@ class CameraSpec:
 
 
 def resolve_camera(camera: CameraIn, default_fov_deg: float) -> CameraSpec:
-    """Intrinsics as given, or from the horizontal field of view (square pixels, centred)."""
+    """Intrinsics as given, or from the horizontal field of view (square pixels, centred:
+    ``tracking.camera.Camera.from_fov``, the one place that turns a view into a focal)."""
+    from xnect.tracking.camera import Camera
+
     w, h = camera.width, camera.height
     if camera.intrinsics is not None:
         k = camera.intrinsics
         return CameraSpec(w, h, k.fx, k.fy, k.cx, k.cy, "intrinsics")
     fov = camera.fov_deg if camera.fov_deg is not None else default_fov_deg
-    f = (w / 2.0) / math.tan(math.radians(fov) / 2.0)
+    c = Camera.from_fov(w, h, fov)
     source = "fov" if camera.fov_deg is not None else "default_fov"
-    return CameraSpec(w, h, f, f, w / 2.0, h / 2.0, source)
+    return CameraSpec(w, h, c.fx, c.fy, c.cx, c.cy, source)
 
 
 class SessionTracker(Protocol):
