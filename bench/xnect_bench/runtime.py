@@ -271,6 +271,7 @@ class EndToEnd:
     msgpack → zenoh put. Timings in milliseconds per stage and per frame."""
 
     def __init__(self, estimator: Any, width: int, height: int, zsession: Any = None) -> None:
+        from xnect.settings import DEFAULT_FOV_DEG
         from xnect.wire import CameraIn, SessionOptions
         from xnect.worker.decode import Limits
         from xnect.worker.stage3 import make_tracker, resolve_camera
@@ -278,7 +279,9 @@ class EndToEnd:
         self.estimator = estimator
         self.limits = Limits(8 << 20, 3840, 2160)
         self.tracker = make_tracker(
-            resolve_camera(CameraIn(width=width, height=height), 60.0), None, SessionOptions()
+            resolve_camera(CameraIn(width=width, height=height), DEFAULT_FOV_DEG),
+            None,
+            SessionOptions(),
         )
         self.timings = StageTimings()
         inner = getattr(self.tracker, "_tracker", None)

@@ -15,8 +15,9 @@ import platformdirs
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from xnect.tracking.camera import DEFAULT_HFOV_DEG as DEFAULT_FOV_DEG
+
 LOOPBACK_NAMES = frozenset({"localhost", "ip6-localhost"})
-DEFAULT_FOV_DEG = 60.0
 
 
 def is_loopback(host: str) -> bool:

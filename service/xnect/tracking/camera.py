@@ -11,7 +11,7 @@ from functools import cached_property
 
 import numpy as np
 
-DEFAULT_HFOV_DEG = 60.0
+DEFAULT_HFOV_DEG = 60.0  # the one default field of view (Settings.default_fov_deg's default)
 
 
 @dataclass(frozen=True)
