@@ -147,7 +147,9 @@ class DefaultEstimator:
         plans_ = list(plans or [FULL] * len(frames))
         priors_ = list(priors or [None] * len(frames))
         t = StageClock(timings)
-        proposed = self._proposals.submit(self._propose, frames, plans_, priors_)
+        # Most tracked frames look for nobody: then there is nothing to hand to the thread.
+        looks = any(plan.looks for plan in plans_)
+        proposed = self._proposals.submit(self._propose, frames, plans_, priors_) if looks else None
         # The known people (each frame's prior regions, which merge_regions puts first).
         known = [
             _as_rois((np.zeros((0, 4)) if p is None else np.asarray(p))[: self.options.max_people])
@@ -155,7 +157,10 @@ class DefaultEstimator:
         ]
         known_batch = self._landmarks(frames, known)
         t.lap("stage2_landmarks")
-        people, detect_ms = proposed.result()
+        if proposed is None:
+            people, detect_ms = [MoveNetPeople.empty() for _ in frames], 0.0
+        else:
+            people, detect_ms = proposed.result()
         t.lap("stage1_wait")
         if timings is not None:
             timings.add("stage1_detect", detect_ms)
@@ -174,13 +179,10 @@ class DefaultEstimator:
         if sum(counts) == 0:
             return [FramePoses.empty(f.shape[1], f.shape[0]) for f in frames]
         # Per frame: its known people, then its new ones (the order of rois).
-        k_counts, f_counts = [len(r) for r in known], [len(r) for r in fresh]
-        k_start, f_start = np.cumsum([0, *k_counts]), np.cumsum([0, *f_counts])
-        order = np.concatenate([
-            np.concatenate([np.arange(k_start[i], k_start[i + 1]),
-                            len(known_batch) + np.arange(f_start[i], f_start[i + 1])])
-            for i in range(len(frames))
-        ]).astype(np.int64)  # fmt: skip
+        k_rows = np.split(np.arange(len(known_batch)), np.cumsum([len(r) for r in known])[:-1])
+        f_rows = np.split(len(known_batch) + np.arange(len(fresh_batch)),
+                          np.cumsum([len(r) for r in fresh])[:-1])  # fmt: skip
+        order = np.concatenate([np.concatenate(kf) for kf in zip(k_rows, f_rows, strict=True)])
         batch = LandmarkBatch.cat([known_batch, fresh_batch]).take(order)
         joints_2d, joints_3d, confidence = landmarks_to_skeleton(batch)
         nxt = rois_from_landmarks(batch)

@@ -24,7 +24,6 @@ from scipy.optimize import linear_sum_assignment
 
 from xnect.skeleton import JOINT_NAMES
 from xnect.tracking import kernels
-from xnect.tracking.kernels import HDIV, SDIV, hs_counts, torso_box_floats
 
 HIST_BINS = (30, 30)
 TORSO_JOINTS = np.array(
@@ -45,7 +44,7 @@ def torso_boxes(
     x1, y1 clipped to the image. The box spans the confident shoulders and hips, shrunk by
     10 % horizontally; with fewer than 3 of them, the upper-middle part of the person box."""
     p = joints_2d.shape[0]
-    box = np.nan_to_num(torso_box_floats(
+    box = np.nan_to_num(kernels.torso_box_floats(
         np.asarray(joints_2d[:, TORSO_JOINTS], np.float64),
         np.asarray(confidence[:, TORSO_JOINTS], np.float64),
         np.asarray(fallback, np.float64).reshape(p, 4), min_confidence,
@@ -90,7 +89,7 @@ def appearance_histograms(
     bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
     b = np.where(((bw < 2) | (bh < 2))[:, None], 0, b)  # too small: no pixels, no appearance
     steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / max_pixels))).astype(np.int64)
-    h = hs_counts(frame_bgr, b, steps, nh, ns, SDIV, HDIV)
+    h = kernels.hs_counts(frame_bgr, b, steps, nh, ns, kernels.SDIV, kernels.HDIV)
     if p == 0:
         return h.astype(np.float32)
     if smooth_bins > 0:

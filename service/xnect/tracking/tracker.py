@@ -621,11 +621,11 @@ class Tracker:
         pose = forward_kinematics(theta, offsets, scale)
         quats = pose.quaternions()
         px = self.camera.project(pose.positions)
-        placed = self._place(tracks, pose.positions, t_us)
+        conf = np.stack([tr.conf for tr in tracks])
+        placed = self._place(tracks, pose.positions, conf, t_us)
         # The root's world rotation: the camera-to-world rotation after the camera-relative root.
         world_q = canonical_quaternions(quaternion_product(placed.plane.world_quaternion[None],
                                                            quats[:, 0]))  # fmt: skip
-        conf = np.stack([tr.conf for tr in tracks])
         finite = np.stack([tr.finite_3d for tr in tracks])
         state = np.where(
             conf >= opt.tracked_confidence,
@@ -660,16 +660,18 @@ class Tracker:
             )
         return out
 
-    def _place(self, tracks: list[_Track], positions: np.ndarray, t_us: int) -> _Placed:
+    def _place(
+        self, tracks: list[_Track], positions: np.ndarray, conf: np.ndarray, t_us: int
+    ) -> _Placed:
         """Place the fitted people (positions (P, J, 3), camera frame, from the reprojection
-        fit) on the floor: feed the floor estimate with their planted feet, take each person's
-        distance from its planted foot where the floor is known (``distance_from_feet``),
-        filter the root on the floor (``_filter_roots``), and express everything in both
-        frames."""
+        fit; conf (P, J) their joints' confidence this frame) on the floor: feed the floor
+        estimate with their planted feet, take each person's distance from its planted foot
+        where the floor is known (``distance_from_feet``), filter the root on the floor
+        (``_filter_roots``), and express everything in both frames."""
         opt = self.options
         box_h = np.maximum(np.array([tr.box[3] - tr.box[1] for tr in tracks]), 1.0)
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
-        seen = np.stack([tr.conf[_ANKLES] for tr in tracks]).min(axis=1) >= opt.tracked_confidence
+        seen = conf[:, _ANKLES].min(axis=1) >= opt.tracked_confidence
         rows = np.flatnonzero(seen)
         before = self._floor.floor.plane
         feet, _ = planted_feet(positions, before)
