@@ -166,6 +166,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         args.models, args.cache_dir or settings.cache_dir, settings.inference_threads,
         getattr(args, "providers", None) or settings.providers,
         getattr(args, "precision", None) or settings.precision,
+        getattr(args, "landmarks", None) or ("heavy" if photos else "full"),
     )  # fmt: skip
     frames = iter_frames(source)
     track = not photos and not args.no_track

@@ -7,10 +7,13 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
+import numpy as np
 import pytest
-from xnect.skeleton import NUM_JOINTS
+from xnect.evaluation import match_greedy, mpjpe_mm, oks
+from xnect.skeleton import COCO_INDEX, JOINT_NAMES, LIMB_NAMES, NUM_JOINTS
 
 XNECT = [sys.executable, "-m", "xnect.cli"]
 
@@ -95,6 +98,48 @@ def test_folder_of_photos_keeps_each_photo_its_size_name_and_people(
         assert alone.returncode == 0, alone.stderr
         assert len(r["people"]) == len(json.loads(alone.stdout)["people"]), photo.name
     assert sum(len(r["people"]) for r in results) >= 11
+
+
+def test_photos_as_the_cli_gives_them_find_people_and_their_3d_pose(
+    model_cache: Path | None, shared_data: Path, coco: dict[str, Any], h36m: dict[str, Any],
+    tmp_path: Path,
+) -> None:  # fmt: skip
+    """`xnect process` on photos (BlazePose heavy by default): ≥ 11 of the 12 coco people with
+    ≥ 10 labelled keypoints matched at OKS ≥ 0.5, and the Human3.6M frames' root-relative
+    MPJPE (12 limb joints, mid-hips, no alignment) ≤ 138 mm (full: 10 of 12 and 146.8 mm)."""
+    proc = run_xnect("process", str(shared_data / "coco"), model_cache=model_cache)
+    assert proc.returncode == 0, proc.stderr
+    matched = wanted = 0
+    for r in (json.loads(x) for x in proc.stdout.splitlines()):
+        image = next(i for i in coco["images"] if i["file_name"] == r["source"])
+        anns = [a for a in coco["annotations"] if a["image_id"] == image["id"]]
+        gt = np.array([a["keypoints"] for a in anns], float).reshape(-1, 17, 3)
+        pred = np.array([p["joints_2d"] for p in r["people"]], float).reshape(-1, NUM_JOINTS, 2)
+        m = match_greedy(oks(pred[:, COCO_INDEX], gt, np.array([a["area"] for a in anns])), 0.5)
+        big = np.array([a["num_keypoints"] >= 10 for a in anns])
+        wanted += int(big.sum())
+        matched += int(big[m.pairs[:, 1]].sum())
+    names = h36m["joint_names"]
+    for i, f in enumerate(h36m["frames"]):  # same-size frames of four subjects: --photos
+        (tmp_path / f"{i}.jpg").write_bytes((shared_data / "h36m" / f["image"]).read_bytes())
+    proc = run_xnect("process", str(tmp_path), "--photos", model_cache=model_cache)
+    assert proc.returncode == 0, proc.stderr
+    errors = []
+    limbs = [JOINT_NAMES.index(n) for n in LIMB_NAMES]
+    hips = [JOINT_NAMES.index("left_hip"), JOINT_NAMES.index("right_hip")]
+    for r, f in zip((json.loads(x) for x in proc.stdout.splitlines()), h36m["frames"],
+                    strict=True):  # fmt: skip
+        gt2d, gt3d = np.asarray(f["joints_2d"], float), np.asarray(f["joints_3d"], float)
+        people = [np.asarray(p["joints_2d"], float) for p in r["people"]]
+        best = int(np.argmin([np.linalg.norm(j.mean(0) - gt2d.mean(0)) for j in people]))
+        pred = np.asarray(r["people"][best]["joints_3d"], float)
+        gt = gt3d[[names.index(n) for n in LIMB_NAMES]]
+        gt = gt - gt3d[[names.index("left_hip"), names.index("right_hip")]].mean(0)
+        errors.append(float(mpjpe_mm(pred[limbs] - pred[hips].mean(0), gt)))
+    print(f"CLI photos: coco {matched}/{wanted} at OKS >= 0.5; Human3.6M MPJPE "
+          f"{', '.join(f'{e:.0f}' for e in errors)} mm, mean {np.mean(errors):.1f} mm")  # fmt: skip
+    assert wanted == 12 and matched >= 11
+    assert np.mean(errors) <= 138.0
 
 
 def test_folder_of_same_size_frames_stays_a_video(

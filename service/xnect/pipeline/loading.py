@@ -24,17 +24,21 @@ def load_estimator(
     threads: int = 0,
     providers: str | None = None,
     precision: str = "fp32",
+    landmarks: str = "full",
 ) -> PoseEstimator:
     """``"default"``: person proposals + BlazePose (built into the cache on first use); a
     folder written by ``xnect train distill``: the paper's own networks (XNect native).
     providers: e.g. ``"trt,cuda,cpu"`` (`xnect.pipeline.accel.parse_providers`); precision:
-    ``fp32`` or ``fp16`` (default models only)."""
+    ``fp32`` or ``fp16``; landmarks: the BlazePose variant (default models only)."""
     if models == "default":
         from xnect.pipeline.accel import parse_providers
         from xnect.pipeline.perframe import EstimatorOptions
 
         opts = EstimatorOptions(
-            threads=threads, providers=parse_providers(providers), precision=precision
+            landmarks=landmarks,
+            threads=threads,
+            providers=parse_providers(providers),
+            precision=precision,
         )
         return load_default_estimator(cache_dir, opts)
     from xnect.pipeline.native import NativeOptions, is_native_model_dir, load_native_estimator

@@ -22,6 +22,7 @@ from typing import cast
 import numpy as np
 import onnxruntime as ort
 
+from xnect.evaluation import oks
 from xnect.pipeline.accel import (
     PRECISIONS,
     BoundSession,
@@ -41,9 +42,10 @@ from xnect.pipeline.blazepose import (
     rois_from_landmarks,
 )
 from xnect.pipeline.movenet import MoveNetPeople
-from xnect.pipeline.proposals import PersonProposer, ProposalOptions
+from xnect.pipeline.proposals import SEEN, PersonProposer, ProposalOptions, keypoint_boxes
 from xnect.pipeline.schedule import FULL, ProposalPlan
 from xnect.pipeline.types import FramePoses, StageClock, StageTimings
+from xnect.skeleton import COCO_INDEX
 
 LANDMARK_VARIANTS = ("lite", "full", "heavy")
 
@@ -52,8 +54,10 @@ LANDMARK_VARIANTS = ("lite", "full", "heavy")
 class EstimatorOptions:
     """landmarks: BlazePose variant; proposals: the proposal stage's tiling and thresholds;
     min_pose_flag: BlazePose 'person present' threshold; max_people: most people per frame
-    (a bound on the work, not on what the proposals can find); same_person: two regions
-    closer than this fraction of their size are one person; threads: ONNX Runtime intra-op
+    (a bound on the work, not on what the proposals can find); same_person: a proposal whose
+    centre lies closer than this fraction of a followed region's size is that person;
+    same_pose: two people whose landmarks agree above this keypoint similarity are one
+    (``distinct_people``); threads: ONNX Runtime intra-op
     threads (0 = runtime default); providers: ONNX Runtime execution providers in order of
     preference; landmark_lanes: on a CPU, batches of crops are split over this many
     concurrent landmark calls (0: two where there are at least two cores; 1: one call, see
@@ -64,6 +68,7 @@ class EstimatorOptions:
     min_pose_flag: float = 0.5
     max_people: int = 64
     same_person: float = 0.35
+    same_pose: float = 0.5
     threads: int = 0
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     precision: str = "fp32"  # or "fp16": models converted to float16 (I/O stays float32)
@@ -196,7 +201,8 @@ class DefaultEstimator:
             # a prior region without a detection scores by BlazePose's own presence flag
             score = np.where(np.isnan(sc), flag, sc)
             keep = flag >= self.options.min_pose_flag
-            keep[keep] = distinct_people(regions[sl][keep], score[keep], self.options.same_person)
+            keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
+                                         self.options.same_pose)  # fmt: skip
             half = r.size[:, None] / 2.0
             boxes = np.concatenate([r.center - half, r.center + half], axis=1)
             results.append(
@@ -246,14 +252,19 @@ def _as_rois(regions: np.ndarray) -> Rois:
 
 
 def merge_regions(
-    detected: Rois, detected_scores: np.ndarray, prior: np.ndarray | None, options: EstimatorOptions
+    detected: Rois,
+    detected_scores: np.ndarray,
+    prior: np.ndarray | None,
+    options: EstimatorOptions,
 ) -> tuple[Rois, np.ndarray]:
     """The frame's person regions: the previous frame's regions (prior, (Q, 4)) first, then the
-    detections that no prior region already covers, at most ``options.max_people``.
+    detections that are none of those people, at most ``options.max_people``.
 
     Returns the regions and their scores (P,): the detection's person score, NaN for a prior
     region that no detection confirms. A detection covers a prior region when their centres
-    are closer than ``options.same_person`` × the larger side.
+    are closer than ``options.same_person`` × the larger side (a proposal's keypoints are
+    too coarse to tell a person partly behind a followed one from that one: tried, it
+    added people made of two neighbours' halves).
     """
     det_scores = np.asarray(detected_scores, dtype=np.float64)
     if prior is None or len(prior) == 0:
@@ -278,21 +289,40 @@ def _stack(r: Rois) -> np.ndarray:
     return np.concatenate([r.center, r.size[:, None], r.rotation[:, None]], axis=1)
 
 
-def distinct_people(regions: np.ndarray, scores: np.ndarray, same_person: float) -> np.ndarray:
-    """(P,) bool: False for a person whose next-frame region coincides with a better-scoring
-    one (two proposals that converged on the same body). regions: (P, 4) as FramePoses."""
-    p = len(regions)
+def distinct_people(
+    joints_2d: np.ndarray, confidence: np.ndarray, scores: np.ndarray, same_pose: float
+) -> np.ndarray:
+    """(P,) bool: False for a person whose landmarks coincide with a better-scoring one's (two
+    regions that converged on the same body), as pose estimators' keypoint NMS does: the object
+    keypoint similarity (COCO sigmas) of its 17 COCO joints against the better one's seen
+    joints, on that one's keypoint box, above ``same_pose``. Two people who overlap, one partly
+    behind the other, stay apart: their hips may be close, their limbs are not.
+
+    joints_2d: (P, J, 2) px and confidence (P, J) in the project skeleton; scores (P,) (NaN
+    ranks last)."""
+    p = len(joints_2d)
     keep = np.ones(p, bool)
+    if p < 2:
+        return keep
+    kp = np.asarray(joints_2d, np.float64)[:, COCO_INDEX]
+    sim = pose_similarity(kp, kp, np.asarray(confidence)[:, COCO_INDEX])  # row against column
     order = np.argsort(-np.nan_to_num(scores, nan=0.0), kind="stable")
-    for rank, i in enumerate(order):
-        if not keep[i]:
-            continue
-        for j in order[rank + 1 :]:
-            if keep[j]:
-                d = np.linalg.norm(regions[i, :2] - regions[j, :2])
-                if d < same_person * max(regions[i, 2], regions[j, 2]):
-                    keep[j] = False
+    rank = np.empty(p, np.int64)
+    rank[order] = np.arange(p)
+    for i in order:
+        if keep[i]:  # it drops the weaker people on its body
+            keep &= ~((sim[:, i] > same_pose) & (rank > rank[i]))
     return keep
+
+
+def pose_similarity(poses: np.ndarray, ref: np.ndarray, ref_confidence: np.ndarray) -> np.ndarray:
+    """(P, Q) object keypoint similarity (COCO sigmas) of poses (P, 17, 2) px, COCO order,
+    against reference poses ref (Q, 17, 2) px: on each reference's seen joints (confidence
+    (Q, 17) ≥ ``SEEN``), at the scale of its keypoint box."""
+    box = keypoint_boxes(ref.astype(np.float64), ref_confidence)
+    area = np.prod(np.clip(box[:, 2:] - box[:, :2], 1.0, None), axis=1)
+    labelled = np.concatenate([ref, (ref_confidence >= SEEN)[..., None]], axis=-1)
+    return oks(poses.astype(np.float64), labelled, area)
 
 
 def landmark_lanes(options: EstimatorOptions, session: ort.InferenceSession) -> tuple[int, int]:

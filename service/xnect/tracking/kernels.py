@@ -15,7 +15,7 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _fk_one(
     angles: np.ndarray,
     offsets: np.ndarray,
@@ -63,7 +63,7 @@ def _fk_one(
             axes[j, 1, a] = -g[a, 0] * sz * cx + g[a, 1] * cz * cx + g[a, 2] * sx
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def forward_kinematics(
     angles: np.ndarray, offsets: np.ndarray, parents: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -79,7 +79,7 @@ def forward_kinematics(
     return local, world, rel, axes
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _data_one(
     theta: np.ndarray,
     angles: np.ndarray,
@@ -165,7 +165,7 @@ def _data_one(
     return e3d, e2d
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def data_terms(
     theta: np.ndarray,
     angles: np.ndarray,
@@ -205,7 +205,7 @@ def data_terms(
     return e3d, e2d, hh, gg
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _regular_one(
     theta: np.ndarray,
     lower: np.ndarray,
@@ -245,7 +245,7 @@ def _regular_one(
     return wlim * elim, wtemp * etemp, wdepth * dz * dz
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def regular_terms(
     theta: np.ndarray,
     lower: np.ndarray,
@@ -273,7 +273,7 @@ def regular_terms(
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _angles_one(theta: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray,
                 rotation: np.ndarray, nj: int) -> np.ndarray:  # fmt: skip
     out = np.zeros((nj, 3))
@@ -283,7 +283,7 @@ def _angles_one(theta: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray,
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def lm_fit(
     theta0: np.ndarray,
     offsets: np.ndarray,
@@ -377,7 +377,7 @@ def lm_fit(
     return theta, terms, grads, iters
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def damped_steps(
     h: np.ndarray,
     g: np.ndarray,
@@ -414,7 +414,7 @@ def damped_steps(
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> None:
     """Solve a x = b in place for a symmetric positive definite a (K, K): a becomes its
     Cholesky factor L (lower), b becomes x."""
@@ -460,7 +460,7 @@ def _hsv_tables() -> tuple[np.ndarray, np.ndarray]:
 SDIV, HDIV = _hsv_tables()
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def hs_counts(
     frame: np.ndarray,
     boxes: np.ndarray,
@@ -500,7 +500,7 @@ def hs_counts(
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def zxy_quaternions(angles: np.ndarray) -> np.ndarray:
     """Euler angles (N, 3) [x, y, z] radians → unit quaternions (N, 4) x, y, z, w of
     q_z(z) ⊗ q_x(x) ⊗ q_y(y) (the rotation Rz @ Rx @ Ry), with w ≥ 0."""
@@ -522,7 +522,7 @@ def zxy_quaternions(angles: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- 1€ filter
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def one_euro_step(
     x: np.ndarray,
     prev: np.ndarray,
@@ -557,7 +557,7 @@ def one_euro_step(
 # --------------------------------------------------------------------------- floor roots
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def cv_predict(
     x: np.ndarray, cov: np.ndarray, dt: np.ndarray, accel_sigma: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -581,7 +581,7 @@ def cv_predict(
     return xo, co
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def cv_correct(
     x: np.ndarray,
     cov: np.ndarray,
@@ -627,7 +627,7 @@ def cv_correct(
     return xo, co, skip
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def translation_lsq(
     rel: np.ndarray, du: np.ndarray, dv: np.ndarray, w: np.ndarray, fx: float, fy: float
 ) -> np.ndarray:
@@ -661,7 +661,7 @@ def translation_lsq(
 # --------------------------------------------------------------------------- torso boxes
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def torso_box_floats(
     points: np.ndarray, confidence: np.ndarray, fallback: np.ndarray, min_confidence: float
 ) -> np.ndarray:
@@ -694,7 +694,7 @@ def torso_box_floats(
 # --------------------------------------------------------------------------- identity
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def pose_distances(
     x2: np.ndarray,
     cx: np.ndarray,
