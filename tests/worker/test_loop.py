@@ -16,6 +16,7 @@ import pytest
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import NUM_JOINTS
 from xnect.wire import CameraIn, FrameResult, SessionOptions
+from xnect.worker.heap import HeapTrimmer
 from xnect.worker.loop import InferenceLoop
 from xnect.worker.registry import (
     FrameNotProcessedError,
@@ -262,3 +263,32 @@ def test_batch_window_waits_for_the_other_streaming_session() -> None:
         loop.stop()
     assert est.batches[-1] == 2, est.batches
     assert [o.model.frame for o in got_a] == [0, 1] and [o.model.frame for o in got_b] == [0, 1]
+
+
+def test_freed_memory_goes_back_once_the_loop_is_quiet() -> None:
+    """After trim_after_s without work the loop hands freed heap memory back (glibc's
+    malloc_trim), once per quiet spell; new work arms it again."""
+    reg = SessionRegistry(max_sessions=2, queue_len=4)
+    s = new_session(reg)
+    loop = InferenceLoop(reg, lambda: RecordingEstimator(), idle_wait_s=0.02, trim_after_s=0.1)
+    assert loop.heap.available  # this project's machines run glibc
+    loop.start()
+    try:
+        wait_for(lambda: loop.ready)
+        wait_for(lambda: loop.heap.trims == 1)  # the load's garbage
+        time.sleep(0.3)
+        assert loop.heap.trims == 1  # nothing done since: nothing to give back
+        got = collect(s)
+        reg.submit(s, PendingFrame(0, 1, image(1)))
+        wait_for(lambda: len(got) == 1)
+        wait_for(lambda: loop.heap.trims == 2)
+    finally:
+        loop.stop()
+
+
+def test_heap_trimmer_trims_only_after_work() -> None:
+    heap = HeapTrimmer()
+    assert heap.trim() is False
+    heap.busy()
+    assert heap.trim() is True and heap.trims == 1
+    assert heap.trim() is False

@@ -101,7 +101,12 @@ def session_options(
     planned pattern per input shape, and MoveNet's inputs (tiles, whole frames of every
     stream's size) come in many shapes, so a long multi-session run grew without bound
     (`bench/soak.py`: +31 % RSS in 30 s with them). A model with few input shapes (the
-    landmark batches of at most 16 crops) keeps them: about 6 % faster."""
+    landmark batches of at most 16 crops) keeps them: about 6 % faster.
+
+    No CPU memory arena: an arena keeps the peak it ever reached (a burst of crowded frames
+    held ~260 MB for good), while without it memory follows what the runs use and goes back
+    to the system when the worker idles (``xnect.worker.heap``); measured cost ≤ 1 % on the
+    landmarks and about 5 % on MoveNet's own call."""
     if threads < 0:
         raise ValueError(f"threads: expected 0 (one per core) or more, got {threads}")
     so = ort.SessionOptions()
@@ -111,6 +116,7 @@ def session_options(
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.enable_mem_pattern = mem_pattern
+    so.enable_cpu_mem_arena = False
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "1" if spinning else "0")
     return so

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.wire import FrameResult, StreamError
 from xnect.worker.clips import ClipRunner
+from xnect.worker.heap import HeapTrimmer
 from xnect.worker.metrics import Metrics
 from xnect.worker.registry import (
     FrameNotProcessedError,
@@ -41,7 +42,10 @@ class InferenceLoop:
         clips: ClipRunner | None = None,
         idle_wait_s: float = 0.25,
         batch_window_s: float = 0.0,
+        trim_after_s: float = 2.0,
     ) -> None:
+        """trim_after_s: after this long without work, freed memory goes back to the system
+        (``HeapTrimmer``): RSS falls back after a load."""
         self.registry = registry
         self.load_estimator = load_estimator
         self.metrics = metrics
@@ -49,6 +53,8 @@ class InferenceLoop:
         self.clips = clips
         self.idle_wait_s = idle_wait_s
         self.batch_window_s = batch_window_s
+        self.trim_after_s = trim_after_s
+        self.heap = HeapTrimmer()
         self.ready = False
         self.error: str | None = None
         self.batches = 0
@@ -88,7 +94,9 @@ class InferenceLoop:
             self._drain_with_error()
             return
         self.ready = True
+        self.heap.busy()  # loading left garbage behind
         log.info("models loaded, inference loop running")
+        last_work = time.monotonic()
         while not self._stop.is_set():
             batch = self._gather()
             if batch:
@@ -98,7 +106,12 @@ class InferenceLoop:
                 self.clips.step(estimator)
                 self._busy_s += time.monotonic() - t0
             else:
+                if time.monotonic() - last_work >= self.trim_after_s:
+                    self.heap.trim()
                 self.registry.wait(self.idle_wait_s)
+                continue
+            last_work = time.monotonic()
+            self.heap.busy()
         if self.clips is not None:
             self.clips.interrupt()
         self._fail_waiting("worker stopping")
