@@ -508,13 +508,15 @@ def time_tracked(
     fps: float = 30.0,
     truth: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """Stage I–III over consecutive frames as `xnect process` runs a video: its proposal
-    schedule (XNECT_PROPOSAL_*) and the worker's Stage III tracker. Per-frame ms, frames with
-    a person, and with ``truth`` (COCO keypoints (G, 17, 3), areas (G,) of every frame) the
-    frames in which every true person is matched at OKS ≥ 0.5."""
+    """Stage I–III over consecutive frames as `xnect process` runs a video (``frame_results``:
+    its proposal schedule (XNECT_PROPOSAL_*), the worker's Stage III tracker beside the next
+    frame's Stage I/II). Per-frame ms (between consecutive results), frames with a person,
+    and with ``truth`` (COCO keypoints (G, 17, 3), areas (G,) of every frame) the frames in
+    which every true person is matched at OKS ≥ 0.5."""
     from xnect.evaluation import match_greedy, oks
+    from xnect.media import Frame
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
-    from xnect.process import stage3_tracker
+    from xnect.process import frame_results, stage3_tracker
     from xnect.settings import Settings
     from xnect.skeleton import COCO_INDEX
 
@@ -522,18 +524,19 @@ def time_tracked(
     h, w = frames[0].shape[:2]
     stream = PersonStream(ScheduleOptions.from_settings(settings))
     tracker = stage3_tracker(None, (w, h), settings.default_fov_deg)
-    ms, found, people, everyone = [], 0, [], 0
-    for i, f in enumerate(frames):
-        t0 = time.perf_counter()
-        prior, plan = stream.next()
-        (poses,) = estimator.estimate([f], priors=[prior], plans=[plan])
-        stream.update(poses)
-        result, _ = tracker.update(f, poses, round(i * 1e6 / fps))
-        ms.append((time.perf_counter() - t0) * 1e3)
-        found += len(result) > 0
-        people.append(len(result))
-        if truth is not None and result:
-            kp = np.array([p.joints_2d for p in result], float)[:, COCO_INDEX]
+    ms, results = [], []
+    video = (Frame(i, round(i * 1e6 / fps), f, "bench") for i, f in enumerate(frames))
+    t0 = time.perf_counter()
+    for result, _ in frame_results(estimator, video, stream, tracker):
+        now = time.perf_counter()
+        ms.append((now - t0) * 1e3)  # from the previous result to this one
+        t0 = now
+        results.append(result)
+    people = [len(r.people) for r in results]
+    found, everyone = sum(n > 0 for n in people), 0
+    if truth is not None:
+        for r in (r for r in results if r.people):
+            kp = np.array([p.joints_2d for p in r.people], float)[:, COCO_INDEX]
             everyone += len(match_greedy(oks(kp, *truth), 0.5).pairs) == len(truth[0])
     out = {
         "frames": len(ms),

@@ -19,6 +19,7 @@ import itertools
 import json
 import sys
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
@@ -32,7 +33,7 @@ from xnect.wire import FrameResult, GroundPlane, Intrinsics
 
 if TYPE_CHECKING:
     from xnect.media import Frame
-    from xnect.pipeline.types import PoseEstimator
+    from xnect.pipeline.types import FramePoses, PoseEstimator
     from xnect.worker.stage3 import SessionTracker
 
 
@@ -69,29 +70,39 @@ def frame_results(
     tracker: SessionTracker,
     photos: bool = False,
 ) -> Iterator[tuple[FrameResult, list[object]]]:
-    """Each frame's result and the tracker's own per-person objects (for BVH).
+    """Each frame's result and the tracker's own per-person objects (for BVH), in order.
 
     stream: the Stage I/II state (what regions to follow, when to run the proposals);
     tracker: Stage III (ids, camera-frame joints, rotations) or the per-frame stand-in;
-    photos: unrelated photos, each reported at its own size with its file name."""
-    for frame in frames:
-        prior, plan = stream.next()
-        (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
-        stream.update(poses)
+    photos: unrelated photos, each reported at its own size with its file name.
+    Stage III of a frame runs on a thread of its own while the next frame's Stage I/II runs
+    (as the worker's loop does)."""
+
+    def track(frame: Frame, poses: FramePoses) -> tuple[FrameResult, list[object]]:
         people, tracked = tracker.update(frame.image, poses, frame.timestamp_us)
         h, w = frame.image.shape[:2]
-        yield (
-            FrameResult(
-                frame=frame.index,
-                timestamp_us=frame.timestamp_us,
-                width=w,
-                height=h,
-                source=Path(frame.source).name if photos else None,
-                people=people,
-                floor=tracker.floor(),
-            ),
-            tracked,
+        result = FrameResult(
+            frame=frame.index,
+            timestamp_us=frame.timestamp_us,
+            width=w,
+            height=h,
+            source=Path(frame.source).name if photos else None,
+            people=people,
+            floor=tracker.floor(),
         )
+        return result, tracked
+
+    with ThreadPoolExecutor(1, "stage3") as stage3:
+        tracking: Future[tuple[FrameResult, list[object]]] | None = None
+        for frame in frames:
+            prior, plan = stream.next()
+            (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
+            stream.update(poses)
+            if tracking is not None:
+                yield tracking.result()
+            tracking = stage3.submit(track, frame, poses)
+        if tracking is not None:
+            yield tracking.result()
 
 
 def stage3_tracker(

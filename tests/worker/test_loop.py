@@ -292,3 +292,45 @@ def test_heap_trimmer_trims_only_after_work() -> None:
     heap.busy()
     assert heap.trim() is True and heap.trims == 1
     assert heap.trim() is False
+
+
+class GatedTracker(PerFrameTracker):
+    """Stage III that waits for `gate` (a slow Stage III, made deterministic)."""
+
+    def __init__(self, gate: threading.Event) -> None:
+        super().__init__()
+        self.gate = gate
+
+    def update(self, frame_bgr, poses, timestamp_us):  # type: ignore[no-untyped-def]
+        assert self.gate.wait(10)
+        return super().update(frame_bgr, poses, timestamp_us)
+
+
+def test_stage3_of_one_batch_runs_beside_stage1_2_of_the_next() -> None:
+    """While a batch is in Stage III the loop already runs the next batch's Stage I/II; one
+    batch at most waits for Stage III; every frame is answered, in order per session."""
+    reg = SessionRegistry(max_sessions=2, queue_len=4)
+    gate = threading.Event()
+    camera = resolve_camera(CameraIn(width=32, height=24), 60.0)
+    slow = reg.create(camera, None, SessionOptions(tracking=False), GatedTracker(gate))
+    fast = new_session(reg)
+    est = RecordingEstimator()
+    loop = InferenceLoop(reg, lambda: est, max_batch=1)
+    loop.start()
+    try:
+        wait_for(lambda: loop.ready)
+        got_slow, got_fast = collect(slow), collect(fast)
+        reg.submit(slow, PendingFrame(0, 1, image(1)))
+        wait_for(lambda: len(est.batches) == 1)  # batch 1 is now held in Stage III
+        reg.submit(fast, PendingFrame(0, 1, image(2)))
+        reg.submit(fast, PendingFrame(1, 2, image(3)))
+        wait_for(lambda: len(est.batches) == 2)  # batch 2's Stage I/II ran beside it
+        time.sleep(0.1)
+        assert len(est.batches) == 2  # batch 3 waits: one batch at most waits for Stage III
+        assert got_slow == [] and got_fast == []
+        gate.set()
+        wait_for(lambda: len(got_slow) == 1 and len(got_fast) == 2)
+        assert [o.model.frame for o in got_fast if isinstance(o.model, FrameResult)] == [0, 1]
+    finally:
+        gate.set()
+        loop.stop()

@@ -1,8 +1,11 @@
 """The one inference loop: a thread that owns the estimator and batches all live frames.
 
 Each turn takes the waiting frames of all live sessions (round-robin, up to `max_batch`),
-runs one Stage I/II `estimate` call over them, then each session's own Stage III tracker, and
-hands every result to its session (the HTTP waiter, WebSocket clients, the zenoh publisher).
+runs one Stage I/II `estimate` call over them, then hands them to the Stage III thread, which
+runs each session's own tracker and hands every result to its session (the HTTP waiter,
+WebSocket clients, the zenoh publisher) while the loop goes on with the next batch's Stage
+I/II (as the paper runs its CPU-bound Stage III beside the GPU's stages). At most one batch
+waits for Stage III: a slower Stage III holds the loop back rather than queueing frames.
 When no live frame waits, it advances the current clip job by a few frames: clips yield to
 live sessions. The event loop never runs inference.
 """
@@ -13,6 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.wire import FrameResult, StreamError
@@ -63,6 +67,8 @@ class InferenceLoop:
         self._busy_window = (time.monotonic(), 0.0)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="xnect-inference", daemon=True)
+        self._stage3 = ThreadPoolExecutor(1, "xnect-stage3")
+        self._tracking: Future[None] | None = None  # the batch in Stage III
 
     def start(self) -> None:
         self._thread.start()
@@ -112,6 +118,8 @@ class InferenceLoop:
                 continue
             last_work = time.monotonic()
             self.heap.busy()
+        self._wait_for_stage3()
+        self._stage3.shutdown()
         if self.clips is not None:
             self.clips.interrupt()
         self._fail_waiting("worker stopping")
@@ -166,27 +174,47 @@ class InferenceLoop:
                 self.registry.done(session)
             self._busy_s += time.monotonic() - t0
             return
+        for (session, _), frame_poses in zip(batch, poses, strict=True):
+            session.stream.update(frame_poses)  # where to look for its people next frame
         t1 = time.monotonic()
+        self._wait_for_stage3()  # the previous batch's
+        self._tracking = self._stage3.submit(self._track, batch, poses, timings)
+        self.batches += 1
+        self.frames += len(batch)
+        self._busy_s += time.monotonic() - t0
+        if self.metrics is not None:
+            self.metrics.batch_frames.labels("live").observe(len(batch))
+            self.metrics.stage_seconds.labels("stage1_2").observe(t1 - t0)
+
+    def _wait_for_stage3(self) -> None:
+        """Until the batch in Stage III is done."""
+        if self._tracking is not None:
+            self._tracking.result()
+            self._tracking = None
+
+    def _track(
+        self,
+        batch: list[tuple[LiveSession, PendingFrame]],
+        poses: list[FramePoses],
+        timings: StageTimings,
+    ) -> None:
+        """Stage III of a batch (on the Stage III thread), one session's frame after another."""
+        t0 = time.monotonic()
         for (session, frame), frame_poses in zip(batch, poses, strict=True):
             try:
                 self._finish(session, frame, frame_poses)
+            except Exception:  # _finish answers its own errors; this is a bug, not a frame's
+                log.exception("Stage III hand-off failed in session %s", session.id)
             finally:
                 self.registry.done(session)  # idle expiry counts from here
-        t2 = time.monotonic()
-        self.batches += 1
-        self.frames += len(batch)
-        self._busy_s += t2 - t0
         if self.metrics is not None:
             m = self.metrics
-            m.batch_frames.labels("live").observe(len(batch))
-            m.stage_seconds.labels("stage1_2").observe(t1 - t0)
-            m.stage_seconds.labels("stage3").observe(t2 - t1)
+            m.stage_seconds.labels("stage3").observe(time.monotonic() - t0)
             for stage, values in timings.ms.items():
                 m.stage_seconds.labels(stage).observe(sum(values) / 1e3)
 
     def _finish(self, session: LiveSession, frame: PendingFrame, frame_poses: FramePoses) -> None:
         """Stage III of one frame of one session, and its result to everyone who waits."""
-        session.stream.update(frame_poses)  # where to look for its people next frame
         if session.closed:
             frame.fail(FrameNotProcessedError("session_closed", f"session {session.id} closed"))
             return
