@@ -129,3 +129,17 @@ def test_batch_equals_one_by_one(estimator: Any, shared_data: Path) -> None:
         (single,) = estimator.estimate([frame])
         assert len(single) == len(b)
         np.testing.assert_allclose(single.joints_2d, b.joints_2d, atol=0.5)
+
+
+def test_handing_memory_back_changes_no_result(
+    estimator: Any, coco: dict[str, Any], shared_data: Path
+) -> None:
+    """``release_memory`` (the worker calls it when idle: the arenas shrink) runs on the real
+    sessions, and the next photos give the same people bit for bit."""
+    frames = [cv2.imread(str(shared_data / "coco" / i["file_name"])) for i in coco["images"]]
+    before = estimator.estimate(frames)
+    estimator.release_memory()
+    after = estimator.estimate(frames)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_array_equal(a.joints_2d, b.joints_2d)
+        np.testing.assert_array_equal(a.joints_3d, b.joints_3d)

@@ -103,10 +103,8 @@ def session_options(
     (`bench/soak.py`: +31 % RSS in 30 s with them). A model with few input shapes (the
     landmark batches of at most 16 crops) keeps them: about 6 % faster.
 
-    No CPU memory arena: an arena keeps the peak it ever reached (a burst of crowded frames
-    held ~260 MB for good), while without it memory follows what the runs use and goes back
-    to the system when the worker idles (``xnect.worker.heap``); measured cost ≤ 1 % on the
-    landmarks and about 5 % on MoveNet's own call."""
+    The CPU memory arena stays on (without it the one-person pipeline ran about 5 % slower);
+    it keeps the peak it reached until ``shrink_arena`` (the worker, when idle)."""
     if threads < 0:
         raise ValueError(f"threads: expected 0 (one per core) or more, got {threads}")
     so = ort.SessionOptions()
@@ -116,10 +114,21 @@ def session_options(
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.enable_mem_pattern = mem_pattern
-    so.enable_cpu_mem_arena = False
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "1" if spinning else "0")
     return so
+
+
+def shrink_arena(session: ort.InferenceSession, feeds: dict[str, np.ndarray]) -> None:
+    """One small run of a CPU session that ends by handing its arena's unused chunks back
+    (ONNX Runtime's ``memory.enable_memory_arena_shrinkage``): after a burst of crowded
+    frames the arena otherwise keeps its peak for good (12 people × 8 frames: +260 MB).
+    feeds: any valid input, the smaller the better. Sessions on a device are left alone."""
+    if on_device(session):
+        return
+    options = ort.RunOptions()
+    options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    session.run([session.get_outputs()[0].name], feeds, options)
 
 
 def on_device(session: ort.InferenceSession) -> bool:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from xnect.pipeline.accel import shrink_arena
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, REST_OFFSETS
 
 CROP_SIZE = 256
@@ -411,6 +412,13 @@ class BlazePoseLandmarker:
         self.lane_session = lane_session
         self.lanes = lanes
         self._pool = ThreadPoolExecutor(lanes, "landmarks") if lanes > 1 else None
+
+    def release_memory(self) -> None:
+        """Hand the runtime's unused memory back (``accel.shrink_arena``), every session."""
+        crop = {self.input_name: np.zeros((1, CROP_SIZE, CROP_SIZE, 3), np.float32)}
+        for s in (self.session, self.lane_session):
+            if s is not None:
+                shrink_arena(s, crop)
 
     def run(self, crops: np.ndarray, affines: np.ndarray) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from xnect.pipeline.accel import shrink_arena
+
 NUM_KEYPOINTS = 17
 MAX_PEOPLE = 6
 STRIDE = 32
@@ -232,6 +234,10 @@ class MoveNetMultiPose:
         self.min_person_score = min_person_score
         self._input = inputs[0].name
         self._output = outputs[0].name
+
+    def release_memory(self) -> None:
+        """Hand the runtime's unused memory back (``accel.shrink_arena``)."""
+        shrink_arena(self.session, {self._input: np.zeros((1, STRIDE, STRIDE, 3), np.int32)})
 
     def run_raw(
         self, frame_bgr: np.ndarray, long_side: int | None = None

@@ -220,6 +220,11 @@ class DefaultEstimator:
         t.lap("skeleton")
         return results
 
+    def release_memory(self) -> None:
+        """Hand the models' unused runtime memory back (the worker calls it when idle)."""
+        self.proposer.detector.release_memory()
+        self.landmarker.release_memory()
+
     def _propose(
         self,
         frames: Sequence[np.ndarray],

@@ -1,9 +1,9 @@
 """Giving freed memory back to the system when the worker goes idle.
 
-ONNX Runtime (its CPU arena off, see ``pipeline.accel.session_options``), numpy and OpenCV
-free their buffers after each frame, but glibc's allocator keeps freed heap pages mapped;
-``malloc_trim(0)`` returns them. Elsewhere (musl, macOS) there is nothing to call and
-``trim`` does nothing.
+ONNX Runtime's arenas hand their unused chunks back when asked (``accel.shrink_arena``),
+numpy and OpenCV free their buffers after each frame, but glibc's allocator keeps freed heap
+pages mapped; ``malloc_trim(0)`` returns them. Elsewhere (musl, macOS) there is nothing to
+call and ``trim`` does nothing.
 """
 
 from __future__ import annotations
@@ -38,6 +38,11 @@ class HeapTrimmer:
 
     def busy(self) -> None:
         self._dirty = True
+
+    @property
+    def due(self) -> bool:
+        """Work was done since the last trim."""
+        return self._dirty
 
     def trim(self) -> bool:
         """True when memory was handed back (there was work since the last trim)."""

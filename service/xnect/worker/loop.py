@@ -48,8 +48,9 @@ class InferenceLoop:
         batch_window_s: float = 0.0,
         trim_after_s: float = 2.0,
     ) -> None:
-        """trim_after_s: after this long without work, freed memory goes back to the system
-        (``HeapTrimmer``): RSS falls back after a load."""
+        """trim_after_s: after this long without work, the estimator's runtime memory
+        (``release_memory``, where it has one) and the freed heap (``HeapTrimmer``) go back to
+        the system: RSS falls back after a load."""
         self.registry = registry
         self.load_estimator = load_estimator
         self.metrics = metrics
@@ -112,7 +113,10 @@ class InferenceLoop:
                 self.clips.step(estimator)
                 self._busy_s += time.monotonic() - t0
             else:
-                if time.monotonic() - last_work >= self.trim_after_s:
+                if self.heap.due and time.monotonic() - last_work >= self.trim_after_s:
+                    release = getattr(estimator, "release_memory", None)  # optional
+                    if release is not None:
+                        release()  # the runtime's arenas
                     self.heap.trim()
                 self.registry.wait(self.idle_wait_s)
                 continue
