@@ -78,6 +78,12 @@ def frame_results(
     Stage III of a frame runs on a thread of its own while the next frame's Stage I/II runs
     (as the worker's loop does)."""
 
+    def stage12(frame: Frame) -> FramePoses:
+        prior, plan = stream.next()
+        (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
+        stream.update(poses)
+        return poses
+
     def track(frame: Frame, poses: FramePoses) -> tuple[FrameResult, list[object]]:
         people, tracked = tracker.update(frame.image, poses, frame.timestamp_us)
         h, w = frame.image.shape[:2]
@@ -94,15 +100,19 @@ def frame_results(
 
     with ThreadPoolExecutor(1, "stage3") as stage3:
         tracking: Future[tuple[FrameResult, list[object]]] | None = None
-        for frame in frames:
-            prior, plan = stream.next()
-            (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
-            stream.update(poses)
+        while True:
+            try:
+                frame = next(frames, None)
+                poses = None if frame is None else stage12(frame)
+            except Exception:
+                if tracking is not None:  # a bad frame: the last good frame's result first
+                    yield tracking.result()
+                raise
             if tracking is not None:
                 yield tracking.result()
+            if frame is None or poses is None:
+                return
             tracking = stage3.submit(track, frame, poses)
-        if tracking is not None:
-            yield tracking.result()
 
 
 def stage3_tracker(

@@ -334,3 +334,29 @@ def test_a_bad_xnect_setting_is_one_line_and_the_host_does_not_matter(
     done = subprocess.run([*XNECT, "process", str(image)], capture_output=True, text=True,
                           env=env, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
+
+
+def test_frame_results_deliver_every_good_frame_before_a_bad_one() -> None:
+    """Stage III runs a frame behind Stage I/II: when the next frame cannot be read, the
+    result of the last good one still comes out first, then the error."""
+    from xnect.media import Frame, InputError
+    from xnect.pipeline.schedule import PersonStream
+    from xnect.pipeline.types import FramePoses
+    from xnect.process import frame_results
+    from xnect.worker.stage3 import PerFrameTracker
+
+    class Nobody:  # Stage I/II stand-in: nobody in any frame
+        def estimate(self, frames: Any, timings: Any = None, priors: Any = None,
+                     plans: Any = None) -> list[FramePoses]:  # fmt: skip
+            return [FramePoses.empty(f.shape[1], f.shape[0]) for f in frames]
+
+    def frames() -> Any:
+        for i in range(2):
+            yield Frame(i, i * 33_000, np.zeros((24, 32, 3), np.uint8), "clip")
+        raise InputError("clip: frame 2 cannot be decoded")
+
+    got = []
+    with pytest.raises(InputError, match="frame 2"):
+        for result, _ in frame_results(Nobody(), frames(), PersonStream(), PerFrameTracker()):
+            got.append(result.frame)
+    assert got == [0, 1]
