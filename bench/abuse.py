@@ -4,7 +4,8 @@ healthy session that streams real frames at its own pace. Prints one JSON object
     .venv/bin/python bench/abuse.py [--video vtest.avi] [--rounds 3] [--fps 5]
 
 Pass: no answer ≥ 500, the healthy session answers every frame it sends, and the server's
-RSS after the run is within 10 % of before (exit 0; otherwise exit 1 with the reasons).
+RSS after the run is at most 10 % above before (less is fine: the worker hands memory back
+when idle). Exit 0; otherwise exit 1 with the reasons.
 Runs in about a minute; nothing leaves 127.0.0.1.
 """
 
@@ -247,8 +248,8 @@ def main() -> int:
             problems.append(f"answers ≥ 500 or no answer: {sorted(server_errors)}")
         if answered != sent or sent == 0:
             problems.append(f"healthy session answered {answered} of {sent}")
-        if abs(out["rss_change"]) > 0.10:
-            problems.append(f"RSS changed by {out['rss_change']:+.1%}")
+        if out["rss_change"] > 0.10:  # a leak; less after (memory handed back when idle) is fine
+            problems.append(f"RSS grew by {out['rss_change']:+.1%}")
         out["pass"] = not problems
         out["problems"] = problems
         print(json.dumps(out, indent=1))
