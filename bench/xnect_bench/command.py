@@ -25,7 +25,13 @@ def add_command(sub: Any) -> None:
         "native_people",
     )
     p.add_argument("--cache-dir", default=None)
-    p.add_argument("--frames", type=int, default=30)
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="frames per benchmark (default: its own; mediapipe 300, crowd 60, stage3 100, "
+        "others 30)",
+    )
     p.add_argument(
         "--providers",
         default=None,

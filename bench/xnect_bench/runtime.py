@@ -101,6 +101,13 @@ def video_frames(path: Path, count: int) -> list[np.ndarray]:
     return frames
 
 
+def frames_of(args: argparse.Namespace, default: int) -> int:
+    """``--frames`` when given, else the benchmark's own default (MediaPipe's comparison
+    wants 300 frames: in 30 the first frame's full proposal pass dominates)."""
+    frames = getattr(args, "frames", None)
+    return int(frames) if frames else default
+
+
 def percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, dtype=np.float64)
     return {
@@ -152,11 +159,11 @@ def bench_pipeline(args: argparse.Namespace) -> dict[str, Any]:
         scenes["6_people_mosaic_640x480"] = [mosaic(tiles + tiles[:2], 3, 640, 480)]
     vtest = OPENCV_SAMPLES / "vtest.avi"
     if vtest.is_file():
-        scenes["vtest_768x576"] = video_frames(vtest, max(args.frames, 10))
+        scenes["vtest_768x576"] = video_frames(vtest, max(frames_of(args, 30), 10))
     if not scenes:
         raise SystemExit("xnect bench: no benchmark media found (shared/data or opencv-doc)")
     results = {
-        name: time_scenes(estimator, frames, repeats=max(1, args.frames // len(frames)))
+        name: time_scenes(estimator, frames, repeats=max(1, frames_of(args, 30) // len(frames)))
         for name, frames in scenes.items()
     }
     out: dict[str, Any] = {
@@ -405,7 +412,7 @@ def bench_people(args: argparse.Namespace, estimator: Any = None) -> dict[str, A
     from xnect.bus.zenoh_bus import make_config
 
     with zenoh.open(make_config()) as zs:
-        results = run_people(estimator, scenes, max(3, args.frames), zsession=zs)
+        results = run_people(estimator, scenes, max(3, frames_of(args, 30)), zsession=zs)
     out: dict[str, Any] = {
         "benchmark": "people",
         "size": [640, 480],
@@ -563,7 +570,7 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
 
         estimator = load_default_estimator(_cache(args), estimator_options(args))
     python = bench_venv_python(_cache(args))
-    frames = panned_person_frames(data, max(args.frames, 30))
+    frames = panned_person_frames(data, max(frames_of(args, 300), 30))
     time_tracked(estimator, frames[:5])  # warm-up
     ours_a = time_tracked(estimator, frames)
     theirs = run_mediapipe(python, frames, 1)
@@ -635,7 +642,7 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
                 matched += len(m.pairs)
                 wanted += len(gt)
                 false += len(poses) - len(m.pairs)
-            frames = [stills[0]] * max(args.frames, 30)  # a still video of the first scene
+            frames = [stills[0]] * max(frames_of(args, 60), 30)  # a still video of the first scene
             tracked = time_tracked(estimator, frames, truth=truths[0])
         rows.append({
             "size": [width, height_px], "people": people, "height_px": height,
@@ -886,7 +893,7 @@ def bench_stage3(args: argparse.Namespace) -> dict[str, Any]:
     from xnect_bench.stage3 import run
 
     counts = parse_counts(getattr(args, "people", None) or "10")
-    frames = max(args.frames, 10)
+    frames = max(frames_of(args, 100), 10)
     if len(counts) == 1:
         return run(people=counts[0], frames=frames)
     curve = [run(people=n, frames=frames) for n in counts]
