@@ -57,8 +57,8 @@ class EstimatorOptions:
     (a bound on the work, not on what the proposals can find); same_person: a proposal whose
     centre lies closer than this fraction of a followed region's size is that person;
     same_pose: two people whose landmarks agree above this keypoint similarity are one
-    (``distinct_people``); threads: ONNX Runtime intra-op
-    threads (0 = runtime default); providers: ONNX Runtime execution providers in order of
+    (``distinct_people``); threads: ONNX Runtime intra-op threads (0 = runtime default);
+    providers: ONNX Runtime execution providers in order of
     preference; landmark_lanes: on a CPU, batches of crops are split over this many
     concurrent landmark calls (0: two where there are at least two cores; 1: one call, see
     ``BlazePoseLandmarker``)."""
@@ -257,10 +257,7 @@ def _as_rois(regions: np.ndarray) -> Rois:
 
 
 def merge_regions(
-    detected: Rois,
-    detected_scores: np.ndarray,
-    prior: np.ndarray | None,
-    options: EstimatorOptions,
+    detected: Rois, detected_scores: np.ndarray, prior: np.ndarray | None, options: EstimatorOptions
 ) -> tuple[Rois, np.ndarray]:
     """The frame's person regions: the previous frame's regions (prior, (Q, 4)) first, then the
     detections that are none of those people, at most ``options.max_people``.
@@ -324,10 +321,11 @@ def pose_similarity(poses: np.ndarray, ref: np.ndarray, ref_confidence: np.ndarr
     """(P, Q) object keypoint similarity (COCO sigmas) of poses (P, 17, 2) px, COCO order,
     against reference poses ref (Q, 17, 2) px: on each reference's seen joints (confidence
     (Q, 17) ≥ ``SEEN``), at the scale of its keypoint box."""
-    box = keypoint_boxes(ref.astype(np.float64), ref_confidence)
+    ref = np.asarray(ref, np.float64)
+    box = keypoint_boxes(ref, ref_confidence)
     area = np.prod(np.clip(box[:, 2:] - box[:, :2], 1.0, None), axis=1)
     labelled = np.concatenate([ref, (ref_confidence >= SEEN)[..., None]], axis=-1)
-    return oks(poses.astype(np.float64), labelled, area)
+    return oks(np.asarray(poses, np.float64), labelled, area)
 
 
 def landmark_lanes(options: EstimatorOptions, session: ort.InferenceSession) -> tuple[int, int]:
