@@ -10,12 +10,23 @@ import each other that way round).
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
 PARTIAL = ".partial"
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` says the disk is full: ``ENOSPC`` from a write or a close (buffered
+    data are flushed then), or SQLite's ``SQLITE_FULL``."""
+    if isinstance(exc, OSError):
+        return exc.errno == errno.ENOSPC
+    code = getattr(exc, "sqlite_errorcode", None)
+    return isinstance(exc, sqlite3.OperationalError) and code == sqlite3.SQLITE_FULL
 
 
 def partial_path(path: Path) -> Path:

@@ -1,10 +1,14 @@
 """A disk that fills during an upload: a real worker whose data folder is a 2 MB tmpfs gets a
 4 MB clip. The upload is answered 507 with a one-line message (never a 500), the partial file
 is gone, and the worker goes on: it answers a frame of a live session and takes a small
-clip. Needs to mount a tmpfs (root, as in the project's CI container); skipped otherwise."""
+clip. Then the disk is filled to within a few pages of a small clip's size, page by page: the
+upload itself, the flush when the file is closed, or the clip table's write may be the one that
+finds the disk full — each is a 507 (or the clip fits and is taken), never a 500. Needs to
+mount a tmpfs (root, as in the project's CI container); skipped otherwise."""
 
 from __future__ import annotations
 
+import errno
 import os
 import subprocess
 from collections.abc import Iterator
@@ -13,7 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from _server import create_session, jpeg
+from _server import create_session, jpeg, write_clip
 from _support.server import LiveServer
 
 
@@ -55,6 +59,56 @@ def test_a_disk_that_fills_during_an_upload_is_a_507_and_the_worker_goes_on(
                 headers={"Content-Type": "image/jpeg", "X-Session-Token": session["token"]},
             )  # fmt: skip
             assert r.status_code == 200, r.text
+            clip = _small_clip(tmp_path)
+            r = _upload(http, clip)
+            assert r.status_code == 201, r.text
             assert srv.proc is not None and srv.proc.poll() is None
+    finally:
+        srv.stop()
+
+
+def _small_clip(tmp_path: Path) -> bytes:
+    frames = [np.full((120, 160, 3), 40 * i, np.uint8) for i in range(5)]
+    return write_clip(tmp_path / "small.avi", frames).read_bytes()
+
+
+def _upload(http: httpx.Client, body: bytes) -> httpx.Response:
+    return http.post("/v1/clips", content=body, headers={"Content-Type": "video/x-msvideo"})
+
+
+def _fill(path: Path, leave: int) -> None:
+    """Fill the file system of ``path`` (a new file there) until at most ``leave`` bytes are
+    free."""
+    with path.open("wb", buffering=0) as fh:
+        try:
+            while (free := os.statvfs(path).f_bavail * os.statvfs(path).f_frsize) > leave:
+                fh.write(b"\0" * min(free - leave, 1 << 16))
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
+
+
+def test_a_disk_that_is_full_by_a_few_pages_gives_507s_never_a_500(
+    tiny_disk: Path, tmp_path: Path
+) -> None:
+    srv = LiveServer(tiny_disk / "data").start()
+    body = _small_clip(tmp_path)
+    page = os.statvfs(tiny_disk).f_frsize
+    answers = []
+    try:
+        with httpx.Client(base_url=srv.url, timeout=60) as http:
+            filler = tiny_disk / "filler"
+            for pages in range(-2, 12):
+                _fill(filler, max(len(body) + pages * page, 0))
+                r = _upload(http, body)
+                answers.append(r.status_code)
+                assert r.status_code in (201, 507), (pages, r.status_code, r.text)
+                if r.status_code == 507:
+                    assert "disk is full" in r.json()["detail"], r.text
+                    assert not any((tiny_disk / "data" / "clips").rglob("*.partial"))
+                filler.unlink()
+            assert 507 in answers, answers
+            assert srv.proc is not None and srv.proc.poll() is None
+            assert _upload(http, body).status_code == 201
+            assert http.get("/healthz").status_code == 200
     finally:
         srv.stop()

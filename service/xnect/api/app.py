@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import sqlite3
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
@@ -15,6 +16,7 @@ from fastapi.responses import JSONResponse
 
 from xnect.api.routes import clips, ops, sessions, stream, viewer
 from xnect.api.services import Services, default_estimator_loader
+from xnect.files import disk_full
 from xnect.pipeline.types import PoseEstimator
 from xnect.settings import Settings
 
@@ -88,6 +90,8 @@ def create_app(
         lifespan=lifespan,
     )
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    for kind in (OSError, sqlite3.OperationalError):
+        app.add_exception_handler(kind, _disk_full_error)
     app.add_middleware(JsonBodyLimit, max_bytes=settings.max_json_bytes)
     app.include_router(ops.router)
     app.include_router(sessions.router)
@@ -169,6 +173,14 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
         for e in exc.errors()[:MAX_ERRORS]
     ]
     return JSONResponse({"detail": detail}, status_code=422)
+
+
+async def _disk_full_error(request: Request, exc: Exception) -> JSONResponse:
+    """507 where any route finds the worker's disk full (ENOSPC, SQLITE_FULL); other errors
+    of those kinds stay errors of the server."""
+    if not disk_full(exc):
+        raise exc
+    return JSONResponse({"detail": "the worker's disk is full"}, status_code=507)
 
 
 def _document_websocket(app: FastAPI) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import errno
 import shutil
 from typing import Annotated, Literal
 
@@ -14,7 +13,7 @@ from starlette.requests import HTTPConnection
 
 from xnect.api.deps import CLIP_TOKEN_HEADER, ApiKey, ServicesDep, token_of
 from xnect.api.services import Services
-from xnect.files import PARTIAL
+from xnect.files import PARTIAL, disk_full
 from xnect.security import same_secret
 from xnect.wire import (
     CameraIn,
@@ -158,23 +157,23 @@ async def create_clip(
     part = folder / (INPUT_NAME + PARTIAL)
     size = 0
     try:
-        with part.open("wb") as fh:
-            async for chunk in request.stream():
-                size += len(chunk)
-                if size > limit:
-                    raise HTTPException(
-                        status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-                        f"upload over {limit} bytes: the limit is {limit} bytes",
-                    )
-                try:
+        try:  # the disk may fill on a write or on the close's flush
+            with part.open("wb") as fh:
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > limit:
+                        raise HTTPException(
+                            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+                            f"upload over {limit} bytes: the limit is {limit} bytes",
+                        )
                     await asyncio.to_thread(fh.write, chunk)
-                except OSError as exc:
-                    if exc.errno != errno.ENOSPC:
-                        raise
-                    raise HTTPException(
-                        status.HTTP_507_INSUFFICIENT_STORAGE,
-                        f"upload stopped after {size} bytes: the worker's disk is full",
-                    ) from exc
+        except OSError as exc:
+            if not disk_full(exc):
+                raise
+            raise HTTPException(
+                status.HTTP_507_INSUFFICIENT_STORAGE,
+                f"upload stopped after {size} bytes: the worker's disk is full",
+            ) from exc
         if size == 0:
             raise HTTPException(status.HTTP_411_LENGTH_REQUIRED, "empty upload: expected a video")
         part.replace(folder / INPUT_NAME)
@@ -190,9 +189,17 @@ async def create_clip(
         except ValidationError as exc:
             msg = "; ".join(e["msg"] for e in exc.errors())
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg[:300]) from exc
-        row = services.clips.insert(
-            clip_id, filename, size, info, camera, SessionOptions(tracking=tracking), ground
-        )
+        try:
+            row = services.clips.insert(
+                clip_id, filename, size, info, camera, SessionOptions(tracking=tracking), ground
+            )
+        except Exception as exc:
+            if not disk_full(exc):
+                raise
+            raise HTTPException(
+                status.HTTP_507_INSUFFICIENT_STORAGE,
+                f"upload of {size} bytes not queued: the worker's disk is full",
+            ) from exc
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
