@@ -29,7 +29,7 @@ def add_command(sub: Any) -> None:
         "--frames",
         type=int,
         default=None,
-        help="frames per benchmark (default: its own; mediapipe 300, crowd 60, stage3 100, "
+        help="frames per benchmark (default: its own; mediapipe 300, crowd 300, stage3 100, "
         "others 30)",
     )
     p.add_argument(

@@ -519,7 +519,9 @@ def time_tracked(
     its proposal schedule (XNECT_PROPOSAL_*), the worker's Stage III tracker beside the next
     frame's Stage I/II). Per-frame ms (between consecutive results), frames with a person,
     and with ``truth`` (COCO keypoints (G, 17, 3), areas (G,) of every frame) the frames in
-    which every true person is matched at OKS ≥ 0.5."""
+    which every true person is matched at OKS ≥ 0.5. With more than two seconds of frames,
+    also the frame rate of the first two seconds (the proposal sweep looks everywhere) and of
+    the rest (it has backed off where nobody new appears)."""
     from xnect.evaluation import match_greedy, oks
     from xnect.media import Frame
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
@@ -552,6 +554,10 @@ def time_tracked(
         "total_ms": percentiles(ms),
         "fps": round(1e3 / float(np.mean(ms)), 2),
     }
+    settle = round(2 * fps)
+    if len(ms) > settle:
+        out["fps_first_2s"] = round(1e3 / float(np.mean(ms[:settle])), 2)
+        out["fps_after_2s"] = round(1e3 / float(np.mean(ms[settle:])), 2)
     if truth is not None:
         out["frames_with_everyone"] = round(everyone / len(ms), 3)
     return out
@@ -642,7 +648,7 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
                 matched += len(m.pairs)
                 wanted += len(gt)
                 false += len(poses) - len(m.pairs)
-            frames = [stills[0]] * max(frames_of(args, 60), 30)  # a still video of the first scene
+            frames = [stills[0]] * max(frames_of(args, 300), 30)  # a still video of the first scene
             tracked = time_tracked(estimator, frames, truth=truths[0])
         rows.append({
             "size": [width, height_px], "people": people, "height_px": height,
@@ -650,6 +656,8 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
             "recall_oks50": round(matched / wanted, 3),
             "false_per_scene": round(false / len(ann["images"]), 2),
             "photo_ms": percentiles(ms), "tracked_fps": tracked["fps"],
+            "tracked_fps_first_2s": tracked.get("fps_first_2s"),
+            "tracked_fps_after_2s": tracked.get("fps_after_2s"),
             "tracked_people_mean": tracked["people_mean"],
             "tracked_frames_with_everyone": tracked["frames_with_everyone"],
         })  # fmt: skip

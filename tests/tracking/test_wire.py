@@ -8,7 +8,7 @@ from xnect.skeleton import NUM_JOINTS
 from xnect.tracking.camera import Camera
 from xnect.tracking.kinematics import NUM_DOFS
 from xnect.tracking.tracker import Tracker
-from xnect.tracking.wire import tracked_to_wire
+from xnect.tracking.wire import people_to_wire, tracked_to_wire
 from xnect.wire import PersonResult
 
 
@@ -32,6 +32,27 @@ def test_tracked_to_wire_fills_every_field() -> None:
     np.testing.assert_allclose(wire.root_position or [], person.joints_3d[0], atol=1e-5)
     back = PersonResult.model_validate_json(wire.model_dump_json())
     assert back == wire
+    # built without validation: what it holds must pass strict validation as it is
+    assert PersonResult.model_validate(wire.model_dump(), strict=True) == wire
+
+
+def test_people_to_wire_gives_each_person_its_own_rows_and_valid_models() -> None:
+    cam = Camera.from_fov(640, 480)
+    starts = [(-1.0, 0.3, 4.0), (1.0, 0.3, 6.0)]
+    obs = observe([walking_theta(3, start=s) for s in starts],
+                  [person_lengths(1.0, 0), person_lengths(1.1, 1)], cam)  # fmt: skip
+    tracker = Tracker(cam)
+    for t in range(3):
+        img = render(640, 480, list(obs.joints_2d[t]), [(0, 0, 200), (200, 0, 0)])
+        people = tracker.update(img, frame_poses(obs, t, [0, 1], 640, 480), 1 + t * 33_333)
+    assert len(people) == 2
+    wires = people_to_wire(people)
+    for person, wire in zip(people, wires, strict=True):
+        assert wire.id == person.id
+        np.testing.assert_allclose(wire.joints_2d, person.joints_2d, atol=0.01)
+        np.testing.assert_allclose(wire.world_joints_3d, person.world_joints, atol=1e-5)
+        assert wire.tracking_state == person.tracking_state.tolist()
+        assert PersonResult.model_validate(wire.model_dump(), strict=True) == wire
 
 
 def test_tracking_state_per_joint() -> None:

@@ -25,7 +25,9 @@ def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
     the world frame's joints, root position and rotation, root state and spread.
 
     Each field of every person is stacked and rounded in one call (a frame's people cost
-    little more than one)."""
+    little more than one), and the models are built without validation: every value is a
+    Python int, float or list of them by construction (``test_wire`` checks that the result
+    validates), and validating ~500 numbers a person cost 0.13 ms each on this CPU."""
     if not people:
         return []
 
@@ -41,7 +43,7 @@ def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
     w_rot = field("world_root_rotation", 6)
     state = np.stack([p.tracking_state for p in people]).astype(int).tolist()
     return [
-        PersonResult(
+        PersonResult.model_construct(
             id=int(p.id),
             score=round(float(p.score), 4),
             joints_2d=j2d[i],
