@@ -13,6 +13,7 @@ from xnect.tracking.identity import (
     appearance_distance,
     appearance_histograms,
     assign,
+    covered_share,
     pose_distances,
     torso_boxes,
 )
@@ -185,3 +186,35 @@ def test_compiled_hue_saturation_is_opencvs_exactly() -> None:
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     ref = cv2.calcHist([hsv], [0, 1], None, [180, 256], [0, 180, 0, 256])
     np.testing.assert_array_equal(ours, ref)
+
+
+def test_covered_share_of_torsos_inside_other_bodies() -> None:
+    torsos = np.array([[10, 10, 20, 20], [100, 100, 110, 110], [0, 0, 10, 10]], float)
+    bodies = np.array([[0, 0, 15, 30], [0, 0, 15, 20], [200, 200, 220, 240]], float)
+    share = covered_share(torsos, bodies)
+    # person 0: half inside person 1's body (its own body does not count); person 1: free;
+    # person 2: wholly inside person 0's and person 1's bodies
+    np.testing.assert_allclose(share, [0.5, 0.0, 1.0])
+    assert covered_share(torsos[:1], bodies[:1]).tolist() == [0.0]  # alone: uncovered
+    assert covered_share(np.zeros((0, 4)), np.zeros((0, 4))).shape == (0,)
+
+
+@pytest.mark.parametrize("max_covered, back", [(0.3, True), (1.0, False)])
+def test_a_person_first_seen_behind_another_learns_its_own_colours(
+    max_covered: float, back: bool
+) -> None:
+    """Blue walks out from behind red (who stands nearer, drawn over it), is hidden for a
+    second, and comes back: its appearance was learnt only where its torso was its own, so it
+    gets its id back. Learning from the covered frames too (max_covered 1: the old rule)
+    mixes red into it and the returning blue person is someone new."""
+    frames = 100
+    thetas = [
+        walking_theta(frames, start=(0.0, 0.3, 7.0), velocity=(0.8, 0, 0)),
+        walking_theta(frames, start=(0.0, 0.3, 4.0), velocity=(0.0, 0, 0), phase=1.0),
+    ]
+    obs = observe(thetas, [person_lengths(1.0, 3), person_lengths(1.1, 4)], CAM, seed=5)
+    hidden = range(45, 75)
+    tracker = Tracker(CAM, TrackerOptions(appearance_max_covered=max_covered))
+    ids = _run(tracker, obs, [BLUE, RED], visible=lambda t, k: k != 0 or t not in hidden)
+    assert ids[hidden.start - 1][1] == ids[-1][1]  # red, in front, kept throughout
+    assert (ids[-1][0] == ids[hidden.start - 1][0]) is back

@@ -54,6 +54,21 @@ def torso_boxes(
     return np.round(box).astype(np.int64).reshape(p, 4)
 
 
+def covered_share(torsos: np.ndarray, bodies: np.ndarray) -> np.ndarray:
+    """Share of each person's torso box (P, 4) x0, y0, x1, y1 covered by the body box (P, 4)
+    of anyone else (the largest single overlap; 0 alone, 1 with the torso inside another
+    body): a covered torso's colours are partly someone else's."""
+    t = np.asarray(torsos, np.float64).reshape(-1, 4)
+    b = np.asarray(bodies, np.float64).reshape(-1, 4)
+    lo = np.maximum(t[:, None, :2], b[None, :, :2])  # (P, P, 2) overlap corners
+    hi = np.minimum(t[:, None, 2:], b[None, :, 2:])
+    w, h = np.moveaxis(np.clip(hi - lo, 0.0, None), -1, 0)
+    area = np.maximum((t[:, 2] - t[:, 0]) * (t[:, 3] - t[:, 1]), 1.0)
+    share = w * h / area[:, None]
+    np.fill_diagonal(share, 0.0)
+    return share.max(axis=1, initial=0.0)
+
+
 @functools.lru_cache(maxsize=8)
 def _smoothing_matrix(n: int, sigma: float) -> np.ndarray:
     """(n, n) Gaussian smoothing along one histogram axis, mirrored at the borders (as

@@ -36,6 +36,7 @@ from xnect.tracking.identity import (
     appearance_histograms,
     assign,
     combined_cost,
+    covered_share,
     pose_distances,
     torso_boxes,
 )
@@ -73,7 +74,9 @@ class TrackerOptions:
     (detections flicker). min_hits: frames before
     a new track gets an id and is reported (the tracker's first frame activates at once).
     appearance_refresh_s: appearance update period; appearance_frames: frames averaged into
-    the appearance at arrival and after each refresh. bone_frames: frames over which bone
+    the appearance at arrival and after each refresh; appearance_max_covered: a frame whose
+    torso box lies more than this share inside someone else's body is not averaged in (its
+    colours are partly the other person's). bone_frames: frames over which bone
     lengths are averaged. fit_iterations: LM iterations per frame. recovery_rms /
     recovery_frames: a track whose fitted skeleton stays farther than recovery_rms metres
     (RMS over joints) from the 3D prediction for recovery_frames frames is re-initialised
@@ -106,6 +109,7 @@ class TrackerOptions:
     min_hits: int = 2
     appearance_refresh_s: float = 30.0
     appearance_frames: int = 10
+    appearance_max_covered: float = 0.3
     bone_frames: int = 10
     fit_iterations: int = 3
     recovery_rms: float = 0.35
@@ -274,7 +278,9 @@ class _Detections:
     into the frame's FramePoses; j2d (N, J, 2) px (0 where not finite) and conf (N, J) (0
     there); j3d (N, J, 3) root-relative m (0 where not finite), fin3 (N, J); boxes (N, 4);
     scores (N,); hists (N, 30, 30) torso appearance, has_hist (N,) whether it saw any
-    pixel; j2d_or_nan / j3d_or_nan: the filters' inputs (NaN where missing: held)."""
+    pixel, covered (N,) the share of the torso box inside someone else's body box (the box of
+    their confident joints); j2d_or_nan / j3d_or_nan: the filters' inputs (NaN where missing:
+    held)."""
 
     index: np.ndarray
     j2d: np.ndarray
@@ -287,6 +293,7 @@ class _Detections:
     j2d_or_nan: np.ndarray
     j3d_or_nan: np.ndarray
     has_hist: np.ndarray
+    covered: np.ndarray
 
     @property
     def size(self) -> int:
@@ -306,6 +313,11 @@ class _Detections:
         boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
         tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
         hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
+        seen = (conf >= 0.3)[..., None]
+        with np.errstate(invalid="ignore"):
+            lo = np.where(seen, j2d, np.inf).min(axis=1)
+            hi = np.where(seen, j2d, -np.inf).max(axis=1)
+        bodies = np.nan_to_num(np.concatenate([lo, hi], axis=1), posinf=0.0, neginf=0.0)
         return cls(
             index=np.flatnonzero(keep),
             j2d=j2d,
@@ -318,6 +330,7 @@ class _Detections:
             j2d_or_nan=np.where(np.isfinite(raw2), raw2, np.nan),
             j3d_or_nan=np.where(fin3[..., None], raw3, np.nan),
             has_hist=hists.sum(axis=(1, 2)) > 0,
+            covered=covered_share(tb, bodies),
         )
 
 
@@ -504,7 +517,8 @@ class Tracker:
             tr.finite_3d, tr.box, tr.score = det.fin3[d], det.boxes[d], float(det.scores[d])
             if (t_us - tr.appearance_us) * 1e-6 >= opt.appearance_refresh_s:
                 tr.appearance_us, tr.appearance_n = t_us, 0
-            if tr.appearance_n < opt.appearance_frames and det.has_hist[d]:
+            clear = det.has_hist[d] and det.covered[d] <= opt.appearance_max_covered
+            if tr.appearance_n < opt.appearance_frames and clear:
                 a = tr.appearance_n
                 tr.appearance = (tr.appearance * a + det.hists[d]) / (a + 1) if a else det.hists[d]
                 tr.appearance_n += 1
