@@ -105,7 +105,7 @@ class TrackerOptions:
     reid_gate_2d: float = 0.5
     reid_gate_growth: float = 0.5
     retention_s: float = 3.0
-    coast_s: float = 0.5
+    coast_s: float = 1.0
     min_hits: int = 2
     appearance_refresh_s: float = 30.0
     appearance_frames: int = 10
