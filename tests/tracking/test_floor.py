@@ -74,6 +74,29 @@ def test_too_little_evidence_keeps_the_default_and_a_given_plane_wins() -> None:
     assert est.floor.plane == given and est.floor.source == "given" and est.floor.confidence == 1
 
 
+def test_feet_on_a_line_never_tilt_the_floor_and_an_area_is_found_as_the_ring_turns() -> None:
+    """One person walking a straight line: the feet span no area, so the default stays; once
+    the ring of held feet (a small one here, wrapped many times) holds people walking across
+    the floor, it is fitted."""
+    plane = GroundPlane(3.0, 0.3)
+    opts = FloorOptions(max_points=200, min_points=20)
+    est = FloorEstimator(opts)
+    line, off, ids = _feet(plane, 1, 400)  # one straight walk
+    for i in range(0, 400, 2):
+        est.add(line[i : i + 2], off[i : i + 2], ids[i : i + 2])
+    assert est.floor.source == "default"
+    pts, off, ids = _feet(plane, 8, 50)
+    order = np.argsort(np.tile(np.arange(50), 8), kind="stable")  # frame by frame
+    pts, off, ids = pts[order], off[order], ids[order]
+    for i in range(0, len(pts), 8):
+        est.add(pts[i : i + 8], off[i : i + 8], ids[i : i + 8])
+    assert est.floor.source == "estimated"
+    assert est.floor.plane.camera_height == pytest.approx(3.0, rel=0.1)  # 200 feet, sizes ±15 %
+    held = est._points[: opts.max_points]  # the running sums are those of the held feet
+    np.testing.assert_allclose(est._sum, held.sum(axis=0), atol=1e-9)
+    np.testing.assert_allclose(est._outer, held.T @ held, atol=1e-8)
+
+
 def test_root_filter_follows_walking_and_averages_depth_jitter() -> None:
     """A person walking at 1.4 m/s, turning once, seen with 0.3 m of jitter along the view ray
     and 3 cm across it: the filtered track is closer to the truth than the measurements, its

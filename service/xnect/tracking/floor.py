@@ -114,17 +114,19 @@ def _up(pitch: np.ndarray | float, roll: np.ndarray | float) -> np.ndarray:
     return np.array([cp * sr, -cp * cr, -sp])
 
 
-def _extents(points: np.ndarray) -> np.ndarray:
-    """(3,) root-mean-square extents of points (N, 3) along their principal axes, largest
-    first."""
-    c = points - points.mean(axis=0)
-    return np.sqrt(np.clip(np.linalg.eigvalsh(c.T @ c / len(points))[::-1], 0.0, None))
+def _extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarray:
+    """(3,) root-mean-square extents along their principal axes, largest first, of n points
+    given by their sum (3,) and the sum of their outer products (3, 3)."""
+    mean = total / n
+    cov = outer / n - np.outer(mean, mean)
+    return np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None))
 
 
-def _covers_an_area(points: np.ndarray, side: float = 0.5) -> bool:
-    """Whether feet (N, 3) span an area (second principal extent ≥ side metres): feet on a
-    line (one person walking straight, or standing) cannot tilt a plane, so no fit is run."""
-    return bool(_extents(points)[1] >= side)
+def _covers_an_area(total: np.ndarray, outer: np.ndarray, n: int, side: float = 0.5) -> bool:
+    """Whether n feet (their sum and sum of outer products) span an area (second principal
+    extent ≥ side metres): feet on a line (one person walking straight, or standing) cannot
+    tilt a plane, so no fit is run."""
+    return bool(_extents(total, outer, n)[1] >= side)
 
 
 def _principal_plane(points: np.ndarray, offsets: np.ndarray) -> GroundPlane | None:
@@ -213,6 +215,10 @@ class FloorEstimator:
         self._offsets = np.zeros(self.options.max_points)
         self._people = np.zeros(self.options.max_points, np.int64)
         self._count = 0  # feet added so far (the buffer keeps the last max_points)
+        # The held feet's sum and sum of outer products, kept as the ring turns: whether they
+        # cover an area is asked every frame until they do (one person walking a line).
+        self._sum = np.zeros(3)
+        self._outer = np.zeros((3, 3))
         self._since_fit = 0
         self._new = 0  # feet added since the last fit
         self.floor = Floor.given(self.given) if self.given else default_floor(self.options)
@@ -231,7 +237,12 @@ class FloorEstimator:
         if self.given is not None:
             return
         m = self.options.max_points
-        at = (self._count + np.arange(len(feet))) % m  # a ring: the oldest feet go first
+        feet, heights, people = feet[-m:], heights[-m:], people[-m:]
+        k = self._count + np.arange(len(feet))
+        at = k % m  # a ring: the oldest feet go first
+        old = self._points[at[k >= m]]
+        self._sum += feet.sum(axis=0) - old.sum(axis=0)
+        self._outer += feet.T @ feet - old.T @ old
         self._points[at], self._offsets[at], self._people[at] = feet, heights, people
         self._count += len(feet)
         self._since_fit += 1
@@ -239,10 +250,12 @@ class FloorEstimator:
         o = self.options
         held = min(self._count, m)
         due = self._since_fit >= o.refit_every and self._new >= o.refit_share * held
-        if due and self._count >= o.min_points and _covers_an_area(self._points[:held]):
+        if due and self._count >= o.min_points and _covers_an_area(self._sum, self._outer, held):
             last = self.floor.plane if self.floor.source == "estimated" else None
             self.floor = fit_floor(self._points[:held], self._offsets[:held],
                                    self._people[:held], o, last)  # fmt: skip
+            held_feet = self._points[:held]  # the running sums afresh (no drift)
+            self._sum, self._outer = held_feet.sum(axis=0), held_feet.T @ held_feet
             self._since_fit = self._new = 0
             if self.found_at is None and self.found:
                 self.found_at = self._frames - 1

@@ -303,7 +303,8 @@ class _Detections:
     def of(cls, frame_bgr: np.ndarray, poses: FramePoses, opt: TrackerOptions) -> _Detections:
         keep = poses.scores >= opt.min_person_score
         raw2 = poses.joints_2d[keep].astype(np.float64)
-        conf = np.clip(np.nan_to_num(poses.confidence[keep].astype(np.float64)), 0.0, 1.0)
+        conf = np.clip(poses.confidence[keep].astype(np.float64), 0.0, 1.0)
+        conf[np.isnan(conf)] = 0.0
         fin2 = np.all(np.isfinite(raw2), axis=-1)  # no finite 2D position: no 2D evidence
         conf = np.where(fin2, conf, 0.0)
         j2d = np.where(fin2[..., None], raw2, 0.0)
@@ -313,11 +314,10 @@ class _Detections:
         boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
         tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
         hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
-        seen = (conf >= 0.3)[..., None]
-        with np.errstate(invalid="ignore"):
-            lo = np.where(seen, j2d, np.inf).min(axis=1)
-            hi = np.where(seen, j2d, -np.inf).max(axis=1)
-        bodies = np.nan_to_num(np.concatenate([lo, hi], axis=1), posinf=0.0, neginf=0.0)
+        seen = (conf >= 0.3)[..., None]  # body boxes of the confident joints (none: empty)
+        lo = np.where(seen, j2d, np.inf).min(axis=1)
+        hi = np.where(seen, j2d, -np.inf).max(axis=1)
+        bodies = np.where(np.isfinite(lo).all(axis=1)[:, None], np.hstack([lo, hi]), 0.0)
         return cls(
             index=np.flatnonzero(keep),
             j2d=j2d,
