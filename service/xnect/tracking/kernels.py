@@ -534,7 +534,7 @@ def one_euro_step(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One 1€ step (``one_euro``) of N filters of K values each: x, prev, prev_dx (N, K),
     dt (N,) seconds → filtered values and their low-passed speeds (N, K). A non-finite x
-    holds the previous value (``one_euro.filter_many``)."""
+    holds the previous value (``one_euro.OneEuroBank``)."""
     n, k = x.shape
     out = np.empty((n, k))
     out_dx = np.empty((n, k))

@@ -40,8 +40,81 @@ def smoothing_factor(dt: float, cutoff: np.ndarray | float) -> np.ndarray:
     return np.asarray(1.0 / (1.0 + tau / dt))
 
 
+class OneEuroBank:
+    """The 1€ state of N filters (rows) of one value shape, stepped together: Stage III keeps
+    one bank per filtered input, one row per track.
+
+    ``add(n)`` appends n rows that start at their first value; ``keep(mask)`` drops rows;
+    ``restart(rows)`` makes rows start again; ``step(rows, x, t)``: x (len(rows), *shape) at t
+    seconds (strictly increasing per row; a repeated or earlier timestamp re-uses that row's
+    previous dt). Non-finite entries of x are passed through as the row's last filtered value
+    (held). Returns the filtered rows (float64)."""
+
+    def __init__(self, params: OneEuroParams, shape: tuple[int, ...]) -> None:
+        self.params = params
+        self.shape = tuple(shape)
+        self.x = np.zeros((0, *self.shape))
+        self.dx = np.zeros((0, *self.shape))
+        self.t = np.zeros(0)
+        self.dt = np.zeros(0)
+        self.started = np.zeros(0, bool)
+
+    def __len__(self) -> int:
+        return len(self.started)
+
+    def add(self, n: int) -> None:
+        self.x = np.concatenate([self.x, np.zeros((n, *self.shape))])
+        self.dx = np.concatenate([self.dx, np.zeros((n, *self.shape))])
+        self.t = np.concatenate([self.t, np.zeros(n)])
+        self.dt = np.concatenate([self.dt, np.full(n, 1.0 / 30.0)])
+        self.started = np.concatenate([self.started, np.zeros(n, bool)])
+
+    def keep(self, mask: np.ndarray) -> None:
+        self.x, self.dx, self.t = self.x[mask], self.dx[mask], self.t[mask]
+        self.dt, self.started = self.dt[mask], self.started[mask]
+
+    def restart(self, rows: np.ndarray) -> None:
+        self.started[rows] = False
+        self.dt[rows] = 1.0 / 30.0
+
+    def step(self, rows: np.ndarray, x: np.ndarray, t: float) -> np.ndarray:
+        rows = np.asarray(rows, np.int64)
+        x = np.asarray(x, np.float64)
+        if x.shape != (len(rows), *self.shape):
+            raise ValueError(
+                f"OneEuroBank.step: expected values of shape {(len(rows), *self.shape)}, "
+                f"got {x.shape}"
+            )
+        started = self.started[rows]
+        if started.all():  # the usual frame: every row going
+            return self._step_going(rows, x, t)
+        out = np.empty_like(x)
+        first = ~started
+        if first.any():
+            r = rows[first]
+            out[first] = np.where(np.isfinite(x[first]), x[first], 0.0)
+            self.x[r], self.dx[r], self.t[r], self.started[r] = out[first], 0.0, t, True
+        if started.any():
+            out[started] = self._step_going(rows[started], x[started], t)
+        return out
+
+    def _step_going(self, rows: np.ndarray, x: np.ndarray, t: float) -> np.ndarray:
+        n = len(rows)
+        dt = t - self.t[rows]
+        dt = np.where(dt > 0, dt, self.dt[rows])
+        p = self.params
+        new, new_dx = kernels.one_euro_step(
+            x.reshape(n, -1), self.x[rows].reshape(n, -1), self.dx[rows].reshape(n, -1), dt,
+            p.min_cutoff, p.beta, p.d_cutoff,
+        )  # fmt: skip
+        out = new.reshape(n, *self.shape)
+        self.x[rows], self.dx[rows] = out, new_dx.reshape(n, *self.shape)
+        self.t[rows], self.dt[rows] = t, dt
+        return out
+
+
 class OneEuroFilter:
-    """Per-instance filter state for arrays of one fixed shape.
+    """One filter for arrays of one fixed shape (a bank of one row).
 
     ``__call__(x, t)``: x any-shape array, t seconds (strictly increasing; a repeated or
     earlier timestamp re-uses the previous frame's dt). Non-finite entries of x are passed
@@ -50,57 +123,28 @@ class OneEuroFilter:
 
     def __init__(self, params: OneEuroParams = OneEuroParams()) -> None:
         self.params = params
-        self.reset()
+        self._bank: OneEuroBank | None = None
 
     def reset(self) -> None:
-        self._x: np.ndarray | None = None
-        self._dx: np.ndarray | None = None
-        self._t: float | None = None
-        self._dt = 1.0 / 30.0
+        if self._bank is not None:
+            self._bank.restart(np.array([0]))
 
     @property
     def value(self) -> np.ndarray | None:
-        return None if self._x is None else self._x.copy()
+        if self._bank is None or not self._bank.started[0]:
+            return None
+        return self._bank.x[0].copy()
 
     def __call__(self, x: np.ndarray, t: float) -> np.ndarray:
-        return filter_many([self], np.asarray(x, np.float64)[None], t)[0]
-
-
-def filter_many(filters: list[OneEuroFilter], x: np.ndarray, t: float) -> np.ndarray:
-    """Step each filter with its row of x (N, ...) at time t (seconds): one vectorised update
-    for the filters that have state (all must share their params), a start for the others.
-    The same result as calling each filter on its row. Returns (N, ...) float64."""
-    x = np.asarray(x, np.float64)
-    out = np.empty_like(x)
-    going = [i for i, f in enumerate(filters) if f._x is not None]
-    for i, f in enumerate(filters):
-        if f._x is None:
-            f._x = np.where(np.isfinite(x[i]), x[i], 0.0)
-            f._dx = np.zeros_like(f._x)
-            f._t = t
-            out[i] = f._x
-    if not going:
-        return out
-    params = filters[going[0]].params
-    if any(filters[i].params is not params and filters[i].params != params for i in going):
-        raise ValueError("filter_many: the filters must share their parameters")
-    prev = np.stack([filters[i]._x for i in going])  # type: ignore[misc]
-    if prev.shape[1:] != x.shape[1:]:
-        raise ValueError(
-            f"OneEuroFilter: expected an array of shape {prev.shape[1:]}, got {x.shape[1:]}"
-        )
-    prev_dx = np.stack([filters[i]._dx for i in going])  # type: ignore[misc]
-    dt = np.array([t - filters[i]._t for i in going])  # type: ignore[operator]
-    last = np.array([filters[i]._dt for i in going])
-    dt = np.where(dt > 0, dt, last)  # a repeated or earlier timestamp: the previous dt
-    n = len(going)
-    new, new_dx = kernels.one_euro_step(
-        x[going].reshape(n, -1), prev.reshape(n, -1), prev_dx.reshape(n, -1), dt,
-        params.min_cutoff, params.beta, params.d_cutoff,
-    )  # fmt: skip
-    new, new_dx = new.reshape(prev.shape), new_dx.reshape(prev.shape)
-    for k, i in enumerate(going):
-        f = filters[i]
-        f._x, f._dx, f._t, f._dt = new[k], new_dx[k], t, float(dt[k])
-        out[i] = new[k]
-    return out
+        x = np.asarray(x, np.float64)
+        if self._bank is None:
+            self._bank = OneEuroBank(self.params, x.shape)
+            self._bank.add(1)
+        elif self._bank.started[0] and x.shape != self._bank.shape:
+            raise ValueError(
+                f"OneEuroFilter: expected an array of shape {self._bank.shape}, got {x.shape}"
+            )
+        elif x.shape != self._bank.shape:  # restarted: a new shape is a new filter
+            self._bank = OneEuroBank(self.params, x.shape)
+            self._bank.add(1)
+        return self._bank.step(np.array([0]), x[None], t)[0]

@@ -8,6 +8,10 @@ initialisation) → placement (``_place``): the floor, given or found from the p
 reprojection fit's distance by their uncertainties; the root is filtered on the floor in the
 world frame (``roots.py``) → ``TrackedPerson`` per active, visible track, in the camera and
 the world frame.
+
+Every track's state is one row of a table of arrays (``_Tracks``): each step works on the rows
+of the tracks it concerns, with no Python loop over people (only the output objects are built
+one by one).
 """
 
 from __future__ import annotations
@@ -49,10 +53,10 @@ from xnect.tracking.kinematics import (
     quaternion_product,
     rest_lengths,
 )
-from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams, filter_many
+from xnect.tracking.one_euro import OneEuroBank, OneEuroParams
 from xnect.tracking.roots import RootFilterOptions
 
-TENTATIVE, ACTIVE, LOST = "tentative", "active", "lost"
+TENTATIVE, ACTIVE, LOST = 0, 1, 2  # track states
 _PARENT_ARR = np.array(PARENTS)
 _REST_LENGTHS = rest_lengths()
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
@@ -211,67 +215,6 @@ class TrackedPerson:
                 raise ValueError(f"TrackedPerson.{name}: expected shape {shape}, got {got}")
 
 
-class _Track:
-    """Mutable per-identity state (internal)."""
-
-    def __init__(self, options: TrackerOptions, t_us: int) -> None:
-        self.id: int | None = None
-        self.state = TENTATIVE
-        self.hits = 0
-        self.frames = 0
-        self.last_us = t_us
-        self.appearance = np.zeros((30, 30), np.float32)
-        self.appearance_us = t_us
-        self.appearance_n = 0  # frames averaged into the current appearance
-        self.f2d = OneEuroFilter(options.filter_2d)
-        self.f3d = OneEuroFilter(options.filter_3d)
-        self.bone_sum = np.zeros(NUM_JOINTS)
-        self.bone_count = np.zeros(NUM_JOINTS)
-        self.scale = 1.0
-        self.theta: np.ndarray | None = None
-        self.theta_prev: np.ndarray | None = None
-        self.bad_frames = 0
-        self.raw_2d = np.zeros((NUM_JOINTS, 2))
-        self.conf = np.zeros(NUM_JOINTS)
-        self.raw_3d = np.zeros((NUM_JOINTS, 3))
-        self.finite_3d = np.zeros(NUM_JOINTS, bool)
-        self.box = np.zeros(4)
-        self.score = 0.0
-        self.detection = -1
-        self.tentative_lost = False
-        self.velocity = np.zeros(2)  # px/s of the 2D centre
-        self.in_2d = np.zeros((NUM_JOINTS, 2))
-        self.in_3d = np.zeros((NUM_JOINTS, 3))
-        # Placement: the floor-position filter (None until started), the root-height filter,
-        # the reported size factor (log), time of the last placement.
-        self.root_x: np.ndarray | None = None
-        self.root_cov = np.zeros((4, 4))
-        self.root_outliers = 0
-        self.root_us = t_us
-        self.f_height = OneEuroFilter(options.root_height)
-        self.log_size: float | None = None
-        self.size_var = 0.0
-
-    def restart_placement(self) -> None:
-        self.root_x = None
-        self.root_outliers = 0
-        self.f_height.reset()
-        self.log_size = None
-
-    @property
-    def lengths(self) -> np.ndarray:
-        mean = self.bone_sum / np.maximum(self.bone_count, 1)
-        return np.where(self.bone_count > 0, mean, _REST_LENGTHS)
-
-    def predicted_2d(self, t_us: int) -> np.ndarray:
-        """(J, 2) last raw 2D joints moved at the track's 2D velocity to time t_us."""
-        return self.raw_2d + self.velocity * ((t_us - self.last_us) * 1e-6)
-
-    @property
-    def box_height(self) -> float:
-        return float(max(self.box[3] - self.box[1], 1.0))
-
-
 @dataclass(frozen=True)
 class _Detections:
     """One frame's detections as Stage III uses them (N kept people, J joints): index (N,)
@@ -314,10 +257,13 @@ class _Detections:
         boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
         tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
         hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
-        seen = (conf >= 0.3)[..., None]  # body boxes of the confident joints (none: empty)
-        lo = np.where(seen, j2d, np.inf).min(axis=1)
-        hi = np.where(seen, j2d, -np.inf).max(axis=1)
-        bodies = np.where(np.isfinite(lo).all(axis=1)[:, None], np.hstack([lo, hi]), 0.0)
+        covered = np.zeros(len(j2d))
+        if len(j2d) > 1:  # body boxes of the confident joints (none: empty)
+            seen = (conf >= 0.3)[..., None]
+            lo = np.where(seen, j2d, np.inf).min(axis=1)
+            hi = np.where(seen, j2d, -np.inf).max(axis=1)
+            bodies = np.where(np.isfinite(lo).all(axis=1)[:, None], np.hstack([lo, hi]), 0.0)
+            covered = covered_share(tb, bodies)
         return cls(
             index=np.flatnonzero(keep),
             j2d=j2d,
@@ -330,8 +276,102 @@ class _Detections:
             j2d_or_nan=np.where(np.isfinite(raw2), raw2, np.nan),
             j3d_or_nan=np.where(fin3[..., None], raw3, np.nan),
             has_hist=hists.sum(axis=(1, 2)) > 0,
-            covered=covered_share(tb, bodies),
+            covered=covered,
         )
+
+
+# Per-track fields of ``_Tracks``: name → (shape of one row, dtype, value of a new row; None:
+# the creation time). J joints, D DOFs.
+_FIELDS: dict[str, tuple[tuple[int, ...], type, float | None]] = {
+    "id": ((), np.int64, -1),  # -1 until the track is confirmed
+    "state": ((), np.int8, TENTATIVE),
+    "tentative_lost": ((), np.bool_, False),  # lost before it was confirmed
+    "hits": ((), np.int64, 0),
+    "frames": ((), np.int64, 0),  # frames since the start or the last re-initialisation
+    "last_us": ((), np.int64, None),
+    "appearance": ((30, 30), np.float32, 0.0),
+    "appearance_us": ((), np.int64, None),
+    "appearance_n": ((), np.int64, 0),  # frames averaged into the current appearance
+    "bone_sum": ((NUM_JOINTS,), np.float64, 0.0),
+    "bone_count": ((NUM_JOINTS,), np.float64, 0.0),
+    "scale": ((), np.float64, 1.0),
+    "theta": ((NUM_DOFS,), np.float64, 0.0),
+    "has_theta": ((), np.bool_, False),
+    "theta_prev": ((NUM_DOFS,), np.float64, 0.0),
+    "has_prev": ((), np.bool_, False),
+    "bad_frames": ((), np.int64, 0),
+    "raw_2d": ((NUM_JOINTS, 2), np.float64, 0.0),
+    "conf": ((NUM_JOINTS,), np.float64, 0.0),
+    "raw_3d": ((NUM_JOINTS, 3), np.float64, 0.0),
+    "finite_3d": ((NUM_JOINTS,), np.bool_, False),
+    "box": ((4,), np.float64, 0.0),
+    "score": ((), np.float64, 0.0),
+    "detection": ((), np.int64, -1),
+    "velocity": ((2,), np.float64, 0.0),  # px/s of the 2D centre
+    "in_2d": ((NUM_JOINTS, 2), np.float64, 0.0),
+    "in_3d": ((NUM_JOINTS, 3), np.float64, 0.0),
+    # Placement: the floor-position filter, the reported size factor (log), their times.
+    "root_x": ((4,), np.float64, 0.0),
+    "has_root": ((), np.bool_, False),
+    "root_cov": ((4, 4), np.float64, 0.0),
+    "root_outliers": ((), np.int64, 0),
+    "root_us": ((), np.int64, None),
+    "log_size": ((), np.float64, 0.0),
+    "has_size": ((), np.bool_, False),
+    "size_var": ((), np.float64, 0.0),
+}
+
+
+class _Tracks:
+    """Every track's state as arrays, one row per track in the order the tracks began (the
+    fields of ``_FIELDS``, and the 1€ banks of the 2D and 3D input and the root height): a
+    frame's work indexes rows, with no Python loop over people."""
+
+    def __init__(self, options: TrackerOptions) -> None:
+        for name, (shape, dtype, _) in _FIELDS.items():
+            setattr(self, name, np.zeros((0, *shape), dtype))
+        self.f2d = OneEuroBank(options.filter_2d, (NUM_JOINTS, 2))
+        self.f3d = OneEuroBank(options.filter_3d, (NUM_JOINTS, 3))
+        self.f_height = OneEuroBank(options.root_height, (1,))
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def __getattr__(self, name: str) -> np.ndarray:  # the fields, for the type checker
+        raise AttributeError(name)
+
+    def add(self, n: int, t_us: int) -> np.ndarray:
+        """Append n new tracks begun at t_us; returns their rows."""
+        if n == 0:
+            return np.zeros(0, np.int64)
+        for name, (shape, dtype, value) in _FIELDS.items():
+            new: np.ndarray = np.full((n, *shape), t_us if value is None else value, dtype)
+            setattr(self, name, np.concatenate([getattr(self, name), new]))
+        for bank in (self.f2d, self.f3d, self.f_height):
+            bank.add(n)
+        return np.arange(len(self) - n, len(self))
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the rows where mask (N,) is True."""
+        if mask.all():
+            return
+        for name in _FIELDS:
+            setattr(self, name, getattr(self, name)[mask])
+        for bank in (self.f2d, self.f3d, self.f_height):
+            bank.keep(mask)
+
+    def lengths(self, rows: np.ndarray) -> np.ndarray:
+        """(R, J) bone lengths of rows: the mean of the learnt ones, the rest lengths where
+        none was learnt."""
+        count = self.bone_count[rows]
+        mean = self.bone_sum[rows] / np.maximum(count, 1)
+        return np.where(count > 0, mean, _REST_LENGTHS)
+
+    def restart_placement(self, rows: np.ndarray) -> None:
+        self.has_root[rows] = False
+        self.root_outliers[rows] = 0
+        self.f_height.restart(rows)
+        self.has_size[rows] = False
 
 
 class Tracker:
@@ -349,7 +389,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget every track and the floor evidence; ids start again from 1."""
         self._floor = FloorEstimator(self.options.floor, self.camera.ground)
-        self._tracks: list[_Track] = []
+        self._tracks = _Tracks(self.options)
         self._next_id = 1
         self._frames = 0
         self._last_us: int | None = None
@@ -370,10 +410,10 @@ class Tracker:
         """Tracks held (tentative, active and lost)."""
         return len(self._tracks)
 
-    def _new_id(self) -> int:
-        i = self._next_id
-        self._next_id += 1
-        return i
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = self._next_id + np.arange(n)
+        self._next_id += n
+        return ids
 
     def update(
         self, frame_bgr: np.ndarray, poses: FramePoses, timestamp_us: int
@@ -393,147 +433,134 @@ class Tracker:
         t_us = int(timestamp_us)
         clock = time.perf_counter()
         det = _Detections.of(frame_bgr, poses, self.options)
-        det_for, unmatched = self._match(det, t_us)
-        seen = self._lifecycle(det_for, unmatched, t_us)
-        self._absorb(seen, det, det_for, t_us)
+        det_of, unmatched = self._match(det, t_us)
+        det_of = self._lifecycle(det_of, unmatched, t_us)
+        seen = np.flatnonzero(det_of >= 0)
+        self._absorb(seen, det, det_of[seen], t_us)
         clock = self._lap("stage3_identity", clock)
         self._fit(seen)
         clock = self._lap("stage3_fit", clock)
         self._frames += 1
         self._last_us = t_us
-        out = self._people([tr for tr in seen if tr.state == ACTIVE and tr.id is not None], t_us)
+        tk = self._tracks
+        out = self._people(seen[(tk.state[seen] == ACTIVE) & (tk.id[seen] >= 0)], t_us)
         self._lap("stage3_output", clock)
         return sorted(out, key=lambda p: p.id)
 
-    def _match(self, det: _Detections, t_us: int) -> tuple[dict[int, int], np.ndarray]:
+    def _match(self, det: _Detections, t_us: int) -> tuple[np.ndarray, np.ndarray]:
         """Detections to tracks: stage 1, tracks seen within the coasting window by
         appearance + 2D + 3D pose; stage 2, re-identification of tracks lost for longer,
-        mainly by appearance, within a growing 2D gate. Returns id(track) → detection index
-        and the unmatched detection indices; forgets identities lost beyond retention."""
-        opt = self.options
-        self._tracks = [
-            tr for tr in self._tracks
-            if tr.state != LOST or (t_us - tr.last_us) * 1e-6 <= opt.retention_s
-        ]  # fmt: skip
-        recent = [
-            tr for tr in self._tracks
-            if tr.state != LOST or (t_us - tr.last_us) * 1e-6 <= opt.coast_s
-        ]  # fmt: skip
-        lost = [tr for tr in self._tracks if tr not in recent]
-        det_for: dict[int, int] = {}
+        mainly by appearance, within a growing 2D gate. Forgets identities lost beyond
+        retention, then returns each track's detection index (N,) (-1: none) and the
+        unmatched detection indices."""
+        opt, tk = self.options, self._tracks
+        lost = tk.state == LOST
+        tk.keep(~lost | ((t_us - tk.last_us) * 1e-6 <= opt.retention_s))
+        age = (t_us - tk.last_us) * 1e-6
+        lost = tk.state == LOST
+        recent = np.flatnonzero(~lost | (age <= opt.coast_s))
+        gone = np.flatnonzero(lost & (age > opt.coast_s))
+        det_of = np.full(len(tk), -1, np.int64)
         unmatched = np.arange(det.size)
-        if recent and det.size:
+        if recent.size and det.size:
             d2, d3 = self._pose_distances(det, np.arange(det.size), recent, t_us)
-            app = appearance_distance(det.hists, np.stack([tr.appearance for tr in recent]))
+            app = appearance_distance(det.hists, tk.appearance[recent])
             matches, unmatched, _ = assign(combined_cost(app, d2, d3, opt.match))
-            for d, k in matches:
-                det_for[id(recent[k])] = int(d)
-                if recent[k].state == LOST:
-                    self._revive(recent[k], reinit=False)
-        if lost and unmatched.size:
-            dt = np.array([(t_us - tr.last_us) * 1e-6 for tr in lost])
-            app = appearance_distance(det.hists[unmatched],
-                                      np.stack([tr.appearance for tr in lost]))  # fmt: skip
-            d2, d3 = self._pose_distances(det, unmatched, lost, t_us)
+            rows = recent[matches[:, 1]]
+            det_of[rows] = matches[:, 0]
+            self._revive(rows[tk.state[rows] == LOST], reinit=False)
+        if gone.size and unmatched.size:
+            dt = age[gone]
+            app = appearance_distance(det.hists[unmatched], tk.appearance[gone])
+            d2, d3 = self._pose_distances(det, unmatched, gone, t_us)
             cost = app + opt.reid_pose_3d * d3 + opt.reid_pose_2d * d2
             gate = opt.reid_gate_2d + opt.reid_gate_growth * dt
             bad = (app > opt.reid_max_appearance) | (d2 > gate[None]) | (cost > opt.reid_max_cost)
-            cost = np.where(bad, np.inf, cost)
-            matches, um, _ = assign(cost)
-            for d, k in matches:
-                det_for[id(lost[k])] = int(unmatched[d])
-                self._revive(lost[k], reinit=True)
+            matches, um, _ = assign(np.where(bad, np.inf, cost))
+            rows = gone[matches[:, 1]]
+            det_of[rows] = unmatched[matches[:, 0]]
+            self._revive(rows, reinit=True)
             unmatched = unmatched[um]
-        return det_for, unmatched
+        return det_of, unmatched
 
-    @staticmethod
     def _pose_distances(
-        det: _Detections, rows: np.ndarray, tracks: list[_Track], t_us: int
+        self, det: _Detections, rows: np.ndarray, tracks: np.ndarray, t_us: int
     ) -> tuple[np.ndarray, np.ndarray]:
         """2D and 3D pose dissimilarities (len(rows), len(tracks)) of the detections at rows
-        against the tracks (their 2D moved on to t_us)."""
+        against the tracks at their rows (their last raw 2D moved at their 2D velocity to
+        t_us; scale: their box heights)."""
+        tk = self._tracks
+        dt = (t_us - tk.last_us[tracks]) * 1e-6
+        predicted = tk.raw_2d[tracks] + tk.velocity[tracks][:, None, :] * dt[:, None, None]
+        box_h = np.maximum(tk.box[tracks, 3] - tk.box[tracks, 1], 1.0)
         return pose_distances(
-            det.j2d[rows], det.conf[rows],
-            np.stack([tr.predicted_2d(t_us) for tr in tracks]),
-            np.stack([tr.conf for tr in tracks]),
-            np.array([tr.box_height for tr in tracks]),
-            det.j3d[rows], np.stack([tr.raw_3d for tr in tracks]),
+            det.j2d[rows], det.conf[rows], predicted, tk.conf[tracks], box_h,
+            det.j3d[rows], tk.raw_3d[tracks],
         )  # fmt: skip
 
-    def _lifecycle(self, det_for: dict[int, int], unmatched: np.ndarray, t_us: int) -> list[_Track]:
+    def _lifecycle(self, det_of: np.ndarray, unmatched: np.ndarray, t_us: int) -> np.ndarray:
         """Unseen tracks become lost (a tentative one only while it could still be
-        confirmed); each unmatched detection starts a track. Returns the tracks seen now."""
-        opt = self.options
-        for tr in self._tracks:
-            if id(tr) in det_for or tr.state == LOST:
-                continue
-            tr.state = LOST
-            if tr.id is None:
-                tr.tentative_lost = True
-        self._tracks = [
-            tr for tr in self._tracks
-            if not (tr.tentative_lost and (t_us - tr.last_us) * 1e-6 > opt.coast_s)
-        ]  # fmt: skip
-        for d in unmatched:
-            tr = _Track(opt, t_us)
-            self._tracks.append(tr)
-            det_for[id(tr)] = int(d)
-        return [tr for tr in self._tracks if id(tr) in det_for]
+        confirmed); each unmatched detection starts a track. Returns each track's detection
+        index (-1: unseen) after that."""
+        opt, tk = self.options, self._tracks
+        unseen = (det_of < 0) & (tk.state != LOST)
+        tk.state[unseen] = LOST
+        tk.tentative_lost[unseen & (tk.id < 0)] = True
+        stay = ~(tk.tentative_lost & ((t_us - tk.last_us) * 1e-6 > opt.coast_s))
+        tk.keep(stay)
+        tk.add(len(unmatched), t_us)
+        return np.concatenate([det_of[stay], unmatched])
 
-    def _absorb(
-        self, seen: list[_Track], det: _Detections, det_for: dict[int, int], t_us: int
-    ) -> None:
-        """Each seen track takes its detection: 2D velocity, raw inputs, appearance (the mean
-        histogram of its first appearance_frames frames, again after each
-        appearance_refresh_s: one small torso's histogram is noisy), bone lengths over its
-        first bone_frames frames, activation and id; then the 1€ filters of all seen tracks'
-        2D and 3D input in one vectorised step."""
-        opt = self.options
-        if not seen:
+    def _absorb(self, seen: np.ndarray, det: _Detections, rows: np.ndarray, t_us: int) -> None:
+        """Each seen track (its rows, and its detection's rows) takes its detection: 2D
+        velocity, raw inputs, appearance (the mean histogram of its first appearance_frames
+        frames with an uncovered torso, again after each appearance_refresh_s: one small
+        torso's histogram is noisy), bone lengths over its first bone_frames frames,
+        activation and id; then the 1€ filters of its 2D and 3D input."""
+        opt, tk = self.options, self._tracks
+        if not len(seen):
             return
-        rows = np.array([det_for[id(tr)] for tr in seen])
-        # 2D velocity (px/s of the joints seen in both frames, at least 3), all tracks at once.
-        dt = np.array([(t_us - tr.last_us) * 1e-6 for tr in seen])
-        both = (np.stack([tr.conf for tr in seen]) >= 0.3) & (det.conf[rows] >= 0.3)
+        # 2D velocity (px/s of the joints seen in both frames, at least 3).
+        dt = (t_us - tk.last_us[seen]) * 1e-6
+        both = (tk.conf[seen] >= 0.3) & (det.conf[rows] >= 0.3)
         n = both.sum(axis=1)
-        moved = np.where(both[..., None], det.j2d[rows] - np.stack([tr.raw_2d for tr in seen]), 0)
+        moved = np.where(both[..., None], det.j2d[rows] - tk.raw_2d[seen], 0)
         shift = moved.sum(axis=1) / np.maximum(n, 1)[:, None]
-        had = np.array([tr.hits > 0 for tr in seen]) & (dt > 0) & (n >= 3)
+        had = (tk.hits[seen] > 0) & (dt > 0) & (n >= 3)
         v = shift / np.where(had, dt, 1.0)[:, None]
-        # Bone lengths of the tracks still learning them, all at once.
+        tk.velocity[seen[had]] = 0.5 * tk.velocity[seen[had]] + 0.5 * v[had]
+        tk.last_us[seen] = t_us
+        tk.detection[seen] = det.index[rows]
+        tk.hits[seen] += 1
+        tk.frames[seen] += 1
+        tk.raw_2d[seen], tk.conf[seen] = det.j2d[rows], det.conf[rows]
+        tk.raw_3d[seen], tk.finite_3d[seen] = det.j3d[rows], det.fin3[rows]
+        tk.box[seen], tk.score[seen] = det.boxes[rows], det.scores[rows]
+        # Appearance.
+        refresh = seen[(t_us - tk.appearance_us[seen]) * 1e-6 >= opt.appearance_refresh_s]
+        tk.appearance_us[refresh], tk.appearance_n[refresh] = t_us, 0
+        clear = det.has_hist[rows] & (det.covered[rows] <= opt.appearance_max_covered)
+        learn = clear & (tk.appearance_n[seen] < opt.appearance_frames)
+        at, hist = seen[learn], det.hists[rows[learn]]
+        a = tk.appearance_n[at].astype(np.float32)[:, None, None]
+        tk.appearance[at] = np.where(a > 0, (tk.appearance[at] * a + hist) / (a + 1), hist)
+        tk.appearance_n[at] += 1
+        # Bone lengths of the tracks still learning them.
         par = np.maximum(_PARENT_ARR, 0)
         j3d, fin3 = det.j3d[rows], det.fin3[rows]
         bones = np.linalg.norm(j3d - j3d[:, par], axis=2)
         bone_ok = fin3 & fin3[:, par] & (_PARENT_ARR >= 0)
-        for k, tr in enumerate(seen):
-            d = int(rows[k])
-            if had[k]:
-                tr.velocity = 0.5 * tr.velocity + 0.5 * v[k]
-            tr.last_us = t_us
-            tr.detection = int(det.index[d])
-            tr.hits += 1
-            tr.frames += 1
-            tr.raw_2d, tr.conf, tr.raw_3d = det.j2d[d], det.conf[d], det.j3d[d]
-            tr.finite_3d, tr.box, tr.score = det.fin3[d], det.boxes[d], float(det.scores[d])
-            if (t_us - tr.appearance_us) * 1e-6 >= opt.appearance_refresh_s:
-                tr.appearance_us, tr.appearance_n = t_us, 0
-            clear = det.has_hist[d] and det.covered[d] <= opt.appearance_max_covered
-            if tr.appearance_n < opt.appearance_frames and clear:
-                a = tr.appearance_n
-                tr.appearance = (tr.appearance * a + det.hists[d]) / (a + 1) if a else det.hists[d]
-                tr.appearance_n += 1
-            if tr.frames <= opt.bone_frames:
-                tr.bone_sum += np.where(bone_ok[k], bones[k], 0.0)
-                tr.bone_count += bone_ok[k]
-            if tr.state == TENTATIVE and (tr.hits >= opt.min_hits or self._frames == 0):
-                tr.state = ACTIVE
-            if tr.state == ACTIVE and tr.id is None:
-                tr.id = self._new_id()
+        young = tk.frames[seen] <= opt.bone_frames
+        tk.bone_sum[seen[young]] += np.where(bone_ok[young], bones[young], 0.0)
+        tk.bone_count[seen[young]] += bone_ok[young]
+        # Activation (the tracker's first frame activates at once) and ids, in track order.
+        ready = (tk.hits[seen] >= opt.min_hits) | (self._frames == 0)
+        tk.state[seen[(tk.state[seen] == TENTATIVE) & ready]] = ACTIVE
+        need = seen[(tk.state[seen] == ACTIVE) & (tk.id[seen] < 0)]
+        tk.id[need] = self._new_ids(len(need))
         t_s = t_us * 1e-6
-        in_2d = filter_many([tr.f2d for tr in seen], det.j2d_or_nan[rows], t_s)
-        in_3d = filter_many([tr.f3d for tr in seen], det.j3d_or_nan[rows], t_s)
-        for k, tr in enumerate(seen):
-            tr.in_2d, tr.in_3d = in_2d[k], in_3d[k]
+        tk.in_2d[seen] = tk.f2d.step(seen, det.j2d_or_nan[rows], t_s)
+        tk.in_3d[seen] = tk.f3d.step(seen, det.j3d_or_nan[rows], t_s)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
@@ -541,168 +568,152 @@ class Tracker:
             self.timings.add(stage, (now - since) * 1e3)
         return now
 
-    @staticmethod
-    def _revive(tr: _Track, reinit: bool) -> None:
-        """A lost track matched again: tentative ones resume, active ones come back; after a
+    def _revive(self, rows: np.ndarray, reinit: bool) -> None:
+        """Lost tracks matched again: tentative ones resume, active ones come back; after a
         long absence the pose is re-initialised (identity, bones and scale kept)."""
-        tr.state = TENTATIVE if tr.id is None else ACTIVE
-        tr.tentative_lost = False
+        tk = self._tracks
+        if not len(rows):
+            return
+        tk.state[rows] = np.where(tk.id[rows] < 0, TENTATIVE, ACTIVE)
+        tk.tentative_lost[rows] = False
         if reinit:
-            tr.theta = None
-            tr.theta_prev = None
-            tr.f2d.reset()
-            tr.f3d.reset()
-            tr.restart_placement()
+            tk.has_theta[rows] = False
+            tk.has_prev[rows] = False
+            tk.f2d.restart(rows)
+            tk.f3d.restart(rows)
+            tk.restart_placement(rows)
 
-    def _problem(self, tracks: list[_Track], with_prev: bool) -> FitProblem:
-        prev: np.ndarray | None = None
-        prev2: np.ndarray | None = None
+    def _problem(self, rows: np.ndarray, with_prev: bool) -> FitProblem:
+        tk = self._tracks
+        prev = prev2 = has_prev2 = None
         if with_prev:
-            th = [tr.theta for tr in tracks if tr.theta is not None]
-            prev = np.stack(th)
-            prev2 = np.stack(
-                [
-                    tr.theta_prev if tr.theta_prev is not None else t
-                    for tr, t in zip(tracks, th, strict=True)
-                ]
-            )
-        target_3d = np.stack([np.where(tr.finite_3d[:, None], tr.in_3d, np.nan) for tr in tracks])
+            prev = tk.theta[rows]
+            has_prev2 = tk.has_prev[rows]
+            prev2 = np.where(has_prev2[:, None], tk.theta_prev[rows], prev)
         return FitProblem.new(
-            offsets=bone_offsets(np.stack([tr.lengths for tr in tracks])),
-            target_3d=target_3d,
-            target_2d=np.stack([tr.in_2d for tr in tracks]),
-            confidence=np.stack([tr.conf for tr in tracks]),
-            scale=np.array([tr.scale for tr in tracks]),
+            offsets=bone_offsets(tk.lengths(rows)),
+            target_3d=np.where(tk.finite_3d[rows][..., None], tk.in_3d[rows], np.nan),
+            target_2d=tk.in_2d[rows],
+            confidence=tk.conf[rows],
+            scale=tk.scale[rows],
             theta_prev=prev,
             theta_prev2=prev2,
-            has_prev2=np.array([tr.theta_prev is not None for tr in tracks]) if with_prev else None,
+            has_prev2=has_prev2,
         )
 
-    def _fit(self, tracks: list[_Track]) -> None:
-        opt = self.options
-        new = [tr for tr in tracks if tr.theta is None]
-        old = [tr for tr in tracks if tr.theta is not None]
-        if new:
+    def _fit(self, seen: np.ndarray) -> None:
+        """One batched skeleton fit of the seen tracks that have a pose; the two-step
+        initialisation of those that have none; tracks whose fit stays far from the 3D
+        prediction (``recovery_rms`` for ``recovery_frames``) start again under a new id."""
+        opt, tk = self.options, self._tracks
+        new, old = seen[~tk.has_theta[seen]], seen[tk.has_theta[seen]]
+        if len(new):
             res = initialise(self._problem(new, with_prev=False), self.camera, opt.weights)
-            for tr, th in zip(new, clip_to_limits(res.theta), strict=True):
-                tr.theta_prev, tr.theta = None, th
-                tr.bad_frames = 0
-        if old:
-            prob = self._problem(old, with_prev=True)
-            theta0 = np.stack([tr.theta for tr in old])  # type: ignore[misc]
-            # Warm start: last frame's pose, re-placed in closed form on this frame's 2D (the
-            # root moves most between frames; LM then refines everything).
-            rel = forward_kinematics(theta0, prob.offsets).positions - theta0[:, None, 0:3]
-            t0 = translation_from_2d(
-                prob.scale[:, None, None] * rel,
-                prob.target_2d,
-                prob.weight_2d,
-                self.camera,
-                fallback_depth=None,
-            )
-            ok = np.isfinite(t0).all(axis=1)
-            theta0[ok, 0:3] = t0[ok]
-            res = fit(theta0, prob, self.camera, opt.weights, max_iter=opt.fit_iterations)
-            assert res.rms_3d is not None
-            for tr, th, e in zip(old, clip_to_limits(res.theta), res.rms_3d, strict=True):
-                tr.theta_prev, tr.theta = tr.theta, th
-                tr.bad_frames = tr.bad_frames + 1 if e > opt.recovery_rms else 0
-            for tr in old:
-                if tr.bad_frames >= opt.recovery_frames:
-                    # Tracking failed (wrong match or local minimum): a new track from here.
-                    tr.id = self._new_id() if tr.state == ACTIVE else None
-                    tr.theta = tr.theta_prev = None
-                    tr.bone_sum[:] = 0.0
-                    tr.bone_count[:] = 0.0
-                    tr.frames = 0
-                    tr.bad_frames = 0
-                    tr.scale = 1.0
-                    tr.restart_placement()
-            redo = [tr for tr in old if tr.theta is None]
-            if redo:
-                res = initialise(self._problem(redo, with_prev=False), self.camera, opt.weights)
-                for tr, th in zip(redo, clip_to_limits(res.theta), strict=True):
-                    tr.theta = th
+            tk.theta[new], tk.has_theta[new] = clip_to_limits(res.theta), True
+            tk.has_prev[new], tk.bad_frames[new] = False, 0
+        if not len(old):
+            return
+        prob = self._problem(old, with_prev=True)
+        theta0 = tk.theta[old]
+        # Warm start: last frame's pose, re-placed in closed form on this frame's 2D (the root
+        # moves most between frames; LM then refines everything).
+        rel = forward_kinematics(theta0, prob.offsets).positions - theta0[:, None, 0:3]
+        t0 = translation_from_2d(prob.scale[:, None, None] * rel, prob.target_2d,
+                                 prob.weight_2d, self.camera, fallback_depth=None)  # fmt: skip
+        ok = np.isfinite(t0).all(axis=1)
+        theta0[ok, 0:3] = t0[ok]
+        res = fit(theta0, prob, self.camera, opt.weights, max_iter=opt.fit_iterations)
+        assert res.rms_3d is not None
+        tk.theta_prev[old], tk.has_prev[old] = tk.theta[old], True
+        tk.theta[old] = clip_to_limits(res.theta)
+        tk.bad_frames[old] = np.where(res.rms_3d > opt.recovery_rms, tk.bad_frames[old] + 1, 0)
+        failed = old[tk.bad_frames[old] >= opt.recovery_frames]
+        if len(failed):
+            # Tracking failed (wrong match or local minimum): a new track from here.
+            active = failed[tk.state[failed] == ACTIVE]
+            tk.id[failed] = -1
+            tk.id[active] = self._new_ids(len(active))
+            tk.has_theta[failed] = tk.has_prev[failed] = False
+            tk.bone_sum[failed] = tk.bone_count[failed] = 0.0
+            tk.frames[failed] = tk.bad_frames[failed] = 0
+            tk.scale[failed] = 1.0
+            tk.restart_placement(failed)
+            res = initialise(self._problem(failed, with_prev=False), self.camera, opt.weights)
+            tk.theta[failed], tk.has_theta[failed] = clip_to_limits(res.theta), True
 
-    def _people(self, tracks: list[_Track], t_us: int) -> list[TrackedPerson]:
+    def _people(self, rows: np.ndarray, t_us: int) -> list[TrackedPerson]:
         """TrackedPerson of each given (fitted, id'd) track: one batched FK, then placement."""
-        if not tracks:
+        if not len(rows):
             return []
-        opt = self.options
-        theta = np.stack([tr.theta for tr in tracks if tr.theta is not None])
-        offsets = bone_offsets(np.stack([tr.lengths for tr in tracks]))
-        scale = np.array([tr.scale for tr in tracks])
+        opt, tk = self.options, self._tracks
+        theta = tk.theta[rows]
+        offsets = bone_offsets(tk.lengths(rows))
+        scale = tk.scale[rows]
         pose = forward_kinematics(theta, offsets, scale)
         quats = pose.quaternions()
         px = self.camera.project(pose.positions)
-        conf = np.stack([tr.conf for tr in tracks])
-        placed = self._place(tracks, pose.positions, conf, t_us)
+        conf = tk.conf[rows]
+        placed = self._place(rows, pose.positions, conf, t_us)
         # The root's world rotation: the camera-to-world rotation after the camera-relative root.
         world_q = canonical_quaternions(quaternion_product(placed.plane.world_quaternion[None],
                                                            quats[:, 0]))  # fmt: skip
-        finite = np.stack([tr.finite_3d for tr in tracks])
         state = np.where(
             conf >= opt.tracked_confidence,
             2,
-            np.where((conf >= opt.inferred_confidence) | finite, 1, 0),
+            np.where((conf >= opt.inferred_confidence) | tk.finite_3d[rows], 1, 0),
         ).astype(np.int8)
-        out = []
-        for i, tr in enumerate(tracks):
-            assert tr.id is not None
-            dofs = theta[i].copy()
-            dofs[0:3] = placed.camera[i, 0]
-            out.append(
-                TrackedPerson(
-                    id=tr.id,
-                    joints_3d=placed.camera[i],
-                    joints_2d=px[i],
-                    confidence=conf[i],
-                    rotations=quats[i],
-                    root_position=placed.camera[i, 0].copy(),
-                    dofs=dofs,
-                    tracking_state=state[i],
-                    score=tr.score,
-                    scale=float(tr.scale * placed.size[i]),
-                    bone_offsets=offsets[i] * tr.scale * placed.size[i],
-                    detection=tr.detection,
-                    world_joints=placed.world[i],
-                    world_root_position=placed.world[i, 0].copy(),
-                    world_root_rotation=world_q[i],
-                    root_state=int(placed.root_state[i]),
-                    root_sd=float(placed.root_sd[i]),
-                )
+        dofs = theta.copy()
+        dofs[:, 0:3] = placed.camera[:, 0]
+        return [
+            TrackedPerson(
+                id=int(tk.id[r]),
+                joints_3d=placed.camera[i],
+                joints_2d=px[i],
+                confidence=conf[i],
+                rotations=quats[i],
+                root_position=placed.camera[i, 0].copy(),
+                dofs=dofs[i],
+                tracking_state=state[i],
+                score=float(tk.score[r]),
+                scale=float(scale[i] * placed.size[i]),
+                bone_offsets=offsets[i] * scale[i] * placed.size[i],
+                detection=int(tk.detection[r]),
+                world_joints=placed.world[i],
+                world_root_position=placed.world[i, 0].copy(),
+                world_root_rotation=world_q[i],
+                root_state=int(placed.root_state[i]),
+                root_sd=float(placed.root_sd[i]),
             )
-        return out
+            for i, r in enumerate(rows)
+        ]
 
     def _place(
-        self, tracks: list[_Track], positions: np.ndarray, conf: np.ndarray, t_us: int
+        self, rows: np.ndarray, positions: np.ndarray, conf: np.ndarray, t_us: int
     ) -> _Placed:
-        """Place the fitted people (positions (P, J, 3), camera frame, from the reprojection
-        fit; conf (P, J) their joints' confidence this frame) on the floor: feed the floor
-        estimate with their planted feet, take each person's distance from its planted foot
-        where the floor is known (``distance_from_feet``), filter the root on the floor
-        (``_filter_roots``), and express everything in both frames."""
-        opt = self.options
-        box_h = np.maximum(np.array([tr.box[3] - tr.box[1] for tr in tracks]), 1.0)
+        """Place the fitted people (the tracks at rows; positions (P, J, 3), camera frame,
+        from the reprojection fit; conf (P, J) their joints' confidence this frame) on the
+        floor: feed the floor estimate with their planted feet, take each person's distance
+        from its planted foot where the floor is known (``distance_from_feet``), filter the
+        root on the floor (``_filter_roots``), and express everything in both frames."""
+        opt, tk = self.options, self._tracks
+        box_h = np.maximum(tk.box[rows, 3] - tk.box[rows, 1], 1.0)
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
-        seen = conf[:, _ANKLES].min(axis=1) >= opt.tracked_confidence
-        rows = np.flatnonzero(seen)
+        seen = np.flatnonzero(conf[:, _ANKLES].min(axis=1) >= opt.tracked_confidence)
         before = self._floor.floor.plane
         feet, _ = planted_feet(positions, before)
-        self._floor.add(positions[rows, FOOT_JOINTS[feet[rows]]], FOOT_HEIGHTS[feet[rows]],
-                        np.array([tracks[i].id for i in rows], np.int64))  # fmt: skip
+        self._floor.add(positions[seen, FOOT_JOINTS[feet[seen]]], FOOT_HEIGHTS[feet[seen]],
+                        tk.id[rows[seen]])  # fmt: skip
         plane = self._floor.floor.plane
         if plane is not before:  # refitted this frame: the planted feet over the new plane
             feet, _ = planted_feet(positions, plane)
-        log_size = np.array([0.0 if tr.log_size is None else tr.log_size for tr in tracks])
-        var_size = np.array([opt.size_sigma**2 if tr.log_size is None else tr.size_var
-                             for tr in tracks]) + opt.size_drift**2  # fmt: skip
+        has = tk.has_size[rows]
+        log_size = np.where(has, tk.log_size[rows], 0.0)
+        var_size = np.where(has, tk.size_var[rows], opt.size_sigma**2) + opt.size_drift**2
         use_floor = opt.place_on_floor and self._floor.found
         foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
         d = distance_from_feet(positions, feet, plane if use_floor else None, box_h, foot_px,
                                log_size, var_size, self.camera.fy, opt)  # fmt: skip
-        for i, tr in enumerate(tracks):
-            tr.log_size, tr.size_var = float(d.log_size[i]), float(d.var_size[i])
+        tk.log_size[rows], tk.size_var[rows], tk.has_size[rows] = d.log_size, d.var_size, True
         size = np.exp(d.log_size)
         rot = plane.world_rotation
         root_w = plane.to_world(positions[:, 0] * np.exp(d.log_distance)[:, None])  # (P, 3)
@@ -713,9 +724,9 @@ class Tracker:
             horiz * d.sd_log + 0.02,
             horiz * foot_px / self.camera.fx + 0.02,
         )
-        x, cov, outlier = self._filter_roots(tracks, xz, r, t_us)
+        x, cov, outlier = self._filter_roots(rows, xz, r, t_us)
         if opt.place_on_floor:
-            height = filter_many([tr.f_height for tr in tracks], root_w[:, 1:2], t_us * 1e-6)[:, 0]
+            height = tk.f_height.step(rows, root_w[:, 1:2], t_us * 1e-6)[:, 0]
         else:
             height = root_w[:, 1]
         root_f = np.stack([x[:, 0], height, x[:, 1]], axis=1)
@@ -727,28 +738,26 @@ class Tracker:
         return _Placed(plane, camera, world, size, state, sd)
 
     def _filter_roots(
-        self, tracks: list[_Track], xz: np.ndarray, r: np.ndarray, t_us: int
+        self, rows: np.ndarray, xz: np.ndarray, r: np.ndarray, t_us: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One step of the floor-position filter for every track at once (``roots.py``):
+        """One step of the floor-position filter for the tracks at rows (``roots.py``):
         measurements xz (P, 2) with covariances r (P, 2, 2). Returns the states (P, 4),
         covariances (P, 4, 4) and which measurements were skipped (P,) bool; new (or
         re-initialised) tracks, and every track without floor placement, start at their
         measurement."""
-        opt = self.options
-        fresh = np.array([tr.root_x is None for tr in tracks]) | (not opt.place_on_floor)
-        x = np.stack([tr.root_x if tr.root_x is not None else np.zeros(4) for tr in tracks])
-        cov = np.stack([tr.root_cov for tr in tracks])
-        dt = np.array([(t_us - tr.root_us) * 1e-6 for tr in tracks])
-        x, cov = roots.predict(x, cov, dt, opt.roots)
-        skipped = np.array([tr.root_outliers for tr in tracks])
-        x, cov, outlier = roots.correct(x, cov, xz, r, skipped, opt.roots)
+        opt, tk = self.options, self._tracks
+        fresh = ~tk.has_root[rows] | (not opt.place_on_floor)
+        x = np.where(tk.has_root[rows][:, None], tk.root_x[rows], 0.0)
+        dt = (t_us - tk.root_us[rows]) * 1e-6
+        x, cov = roots.predict(x, tk.root_cov[rows], dt, opt.roots)
+        x, cov, outlier = roots.correct(x, cov, xz, r, tk.root_outliers[rows], opt.roots)
         x0, cov0 = roots.start(xz, r, opt.roots)
         x = np.where(fresh[:, None], x0, x)
         cov = np.where(fresh[:, None, None], cov0, cov)
         outlier &= ~fresh
-        for i, tr in enumerate(tracks):
-            tr.root_x, tr.root_cov, tr.root_us = x[i], cov[i], t_us
-            tr.root_outliers = tr.root_outliers + 1 if outlier[i] else 0
+        tk.root_x[rows], tk.root_cov[rows], tk.root_us[rows] = x, cov, t_us
+        tk.has_root[rows] = True
+        tk.root_outliers[rows] = np.where(outlier, tk.root_outliers[rows] + 1, 0)
         return x, cov, outlier
 
 
