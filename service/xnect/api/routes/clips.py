@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse
 from pydantic import ValidationError
 from starlette.requests import HTTPConnection
 
+from xnect.api.body import limited_chunks, refuse_declared
 from xnect.api.deps import CLIP_TOKEN_HEADER, ApiKey, ServicesDep, token_of
 from xnect.api.services import Services
 from xnect.files import PARTIAL, disk_full
@@ -143,12 +144,7 @@ async def create_clip(
             "multipart upload: send the video file itself as the request body",
         )
     limit = services.settings.max_clip_bytes
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise HTTPException(
-            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-            f"upload of {declared} bytes: the limit is {limit} bytes",
-        )
+    refuse_declared(request, limit, "upload")
     k, fov = _camera_of(intrinsics, fov_deg)
     ground = _ground_of(ground_plane)
     if k is not None and fov is not None:
@@ -159,13 +155,8 @@ async def create_clip(
     try:
         try:  # the disk may fill on a write or on the close's flush
             with part.open("wb") as fh:
-                async for chunk in request.stream():
+                async for chunk in limited_chunks(request, limit, "upload"):
                     size += len(chunk)
-                    if size > limit:
-                        raise HTTPException(
-                            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-                            f"upload over {limit} bytes: the limit is {limit} bytes",
-                        )
                     await asyncio.to_thread(fh.write, chunk)
         except OSError as exc:
             if not disk_full(exc):

@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, status
 from starlette.responses import JSONResponse
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
+from xnect.api.body import limited_chunks, refuse_declared
 from xnect.api.deps import (
     ApiKey,
     OwnedSessionDep,
@@ -78,23 +79,8 @@ async def post_frame(
             f"Content-Type {ctype or '(none)'!r}: expected one of {', '.join(IMAGE_TYPES)}",
         )
     limit = services.limits.max_bytes
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise HTTPException(
-            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-            f"frame of {declared} bytes: the limit is {limit} bytes",
-        )
-    chunks: list[bytes] = []
-    size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise HTTPException(
-                status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-                f"frame over {limit} bytes: the limit is {limit} bytes",
-            )
-        chunks.append(chunk)
-    body = b"".join(chunks)
+    refuse_declared(request, limit, "frame")
+    body = b"".join([chunk async for chunk in limited_chunks(request, limit, "frame")])
     frame_seq = seq if seq is not None else session.frames_received
     try:
         image = await asyncio.to_thread(decode_image, body, services.limits)
