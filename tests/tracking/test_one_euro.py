@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from xnect.tracking.one_euro import OneEuroFilter, OneEuroParams, smoothing_factor
+from xnect.tracking.one_euro import OneEuroBank, OneEuroFilter, OneEuroParams, smoothing_factor
 
 
 def _run(f: OneEuroFilter, xs: np.ndarray, fps: float = 30.0) -> np.ndarray:
@@ -55,3 +55,26 @@ def test_nan_holds_last_value_and_shape_is_checked() -> None:
         f(np.zeros(3), 2 / 30)
     with pytest.raises(ValueError, match="min_cutoff"):
         OneEuroParams(min_cutoff=0.0)
+
+
+def test_a_bank_steps_its_rows_as_separate_filters_would() -> None:
+    """Rows that start at different frames, one restarted, some values missing: each row of
+    the bank gives what a filter of its own gives."""
+    rng = np.random.default_rng(1)
+    params = OneEuroParams(min_cutoff=1.0, beta=0.3)
+    bank = OneEuroBank(params, (4, 2))
+    alone = [OneEuroFilter(params) for _ in range(3)]
+    for t in range(40):
+        if t in (0, 5, 12):
+            bank.add(1)
+        rows = np.arange(len(bank))
+        if t == 20:
+            bank.restart(np.array([1]))
+            alone[1].reset()
+        x = rng.normal(0, 1.0, (len(rows), 4, 2))
+        x[x > 1.5] = np.nan  # missing values are held
+        got = bank.step(rows, x, t / 30.0)
+        for r in rows:
+            np.testing.assert_array_equal(got[r], alone[r](x[r], t / 30.0))
+    with pytest.raises(ValueError, match="shape"):
+        bank.step(np.arange(3), np.zeros((3, 4, 3)), 2.0)
