@@ -151,8 +151,17 @@ let follow = true;
 let framed = false;
 controls.addEventListener("start", () => { follow = false; });
 
+// Whether the whole sphere lies inside the current view.
+function sees(sphere) {
+  camera.updateMatrixWorld();
+  const frustum = new THREE.Frustum().setFromProjectionMatrix(
+    new THREE.Matrix4().multiplyMatrices(camera.projectionMatrix, camera.matrixWorldInverse));
+  return frustum.planes.every((plane) => plane.distanceToPoint(sphere.center) >= sphere.radius);
+}
+
 // Frame every person: the view looks at the centre of the sphere around all joints, from
-// far enough for the sphere to fit the field of view (and glides there as people move).
+// far enough for the sphere to fit the field of view. It glides there as people move, and
+// jumps there when someone would be off screen (a person walking in at the edge).
 function frameView(result) {
   if (result.people.length === 0 || (!follow && framed)) return;
   const all = [];
@@ -167,7 +176,7 @@ function frameView(result) {
   const goal = sphere.center.clone().addScaledVector(dir, dist);
   camera.far = Math.max(100, dist + 4 * sphere.radius);
   camera.updateProjectionMatrix();
-  if (!framed) {
+  if (!framed || !sees(sphere)) {
     controls.target.copy(sphere.center);
     camera.position.copy(goal);
     framed = true;
