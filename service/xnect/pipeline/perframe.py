@@ -55,10 +55,11 @@ class EstimatorOptions:
     """landmarks: BlazePose variant; proposals: the proposal stage's tiling and thresholds;
     min_pose_flag: BlazePose 'person present' threshold; max_people: most people per frame
     (a bound on the work, not on what the proposals can find); same_person: a proposal whose
-    centre lies closer than this fraction of a followed region's size is that person (on
-    vtest.avi a proposal of the followed person itself lies within about 0.1, the person
-    walking beside it 0.27–0.30 away: 0.35 dropped the second of every such pair, 0.2 finds
-    them: 4.73 → 5.07 people per frame);
+    centre lies closer than this fraction of a followed region's size is that person (a
+    proposal of the followed person itself lies within 0.075 of the side on the MediaPipe
+    benchmark's panned person, the person walking beside someone on vtest.avi 0.27–0.30
+    away: 0.35 dropped the second of every such pair, 0.2 finds them: 4.73 → 5.07 people
+    per frame);
     same_pose: two people whose landmarks agree above this keypoint similarity are one
     (``distinct_people``); threads: ONNX Runtime intra-op threads (0 = runtime default);
     providers: ONNX Runtime execution providers in order of
