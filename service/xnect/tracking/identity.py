@@ -60,8 +60,6 @@ def covered_share(torsos: np.ndarray, bodies: np.ndarray) -> np.ndarray:
     body): a covered torso's colours are partly someone else's."""
     t = np.asarray(torsos, np.float64).reshape(-1, 4)
     b = np.asarray(bodies, np.float64).reshape(-1, 4)
-    if len(t) < 2:
-        return np.zeros(len(t))
     lo = np.maximum(t[:, None, :2], b[None, :, :2])  # (P, P, 2) overlap corners
     hi = np.minimum(t[:, None, 2:], b[None, :, 2:])
     w, h = np.moveaxis(np.clip(hi - lo, 0.0, None), -1, 0)

@@ -137,14 +137,12 @@ class OneEuroFilter:
 
     def __call__(self, x: np.ndarray, t: float) -> np.ndarray:
         x = np.asarray(x, np.float64)
-        if self._bank is None:
-            self._bank = OneEuroBank(self.params, x.shape)
-            self._bank.add(1)
-        elif self._bank.started[0] and x.shape != self._bank.shape:
+        bank = self._bank
+        if bank is None or (not bank.started[0] and x.shape != bank.shape):  # new, or reset
+            bank = self._bank = OneEuroBank(self.params, x.shape)
+            bank.add(1)
+        elif x.shape != bank.shape:
             raise ValueError(
-                f"OneEuroFilter: expected an array of shape {self._bank.shape}, got {x.shape}"
+                f"OneEuroFilter: expected an array of shape {bank.shape}, got {x.shape}"
             )
-        elif x.shape != self._bank.shape:  # restarted: a new shape is a new filter
-            self._bank = OneEuroBank(self.params, x.shape)
-            self._bank.add(1)
-        return self._bank.step(np.array([0]), x[None], t)[0]
+        return bank.step(np.array([0]), x[None], t)[0]

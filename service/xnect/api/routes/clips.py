@@ -180,17 +180,9 @@ async def create_clip(
         except ValidationError as exc:
             msg = "; ".join(e["msg"] for e in exc.errors())
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, msg[:300]) from exc
-        try:
-            row = services.clips.insert(
-                clip_id, filename, size, info, camera, SessionOptions(tracking=tracking), ground
-            )
-        except Exception as exc:
-            if not disk_full(exc):
-                raise
-            raise HTTPException(
-                status.HTTP_507_INSUFFICIENT_STORAGE,
-                f"upload of {size} bytes not queued: the worker's disk is full",
-            ) from exc
+        row = services.clips.insert(  # a full disk here: the app's 507 (and the cleanup below)
+            clip_id, filename, size, info, camera, SessionOptions(tracking=tracking), ground
+        )
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
