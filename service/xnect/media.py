@@ -52,6 +52,21 @@ def decode_image(data: bytes) -> np.ndarray:
     return image
 
 
+def preview_jpeg(image: np.ndarray, max_width: int, quality: int = 75) -> bytes:
+    """(H, W, 3) uint8 BGR → JPEG bytes, scaled down (never up, aspect kept) to at most
+    ``max_width`` px wide."""
+    if max_width < 1:
+        raise ValueError(f"max_width: expected ≥ 1, got {max_width}")
+    h, w = image.shape[:2]
+    if w > max_width:
+        size = (max_width, max(1, round(h * max_width / w)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError(f"cannot encode a {w}x{h} image as JPEG")
+    return buf.tobytes()
+
+
 def read_image(path: Path) -> np.ndarray:
     """Read an image file to (H, W, 3) uint8 BGR; raises InputError when it cannot."""
     try:

@@ -120,6 +120,12 @@ class Settings(BaseSettings):
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
     )
+    frame_preview: bool = Field(
+        True,
+        description="keep each session's last processed frame and serve it as a JPEG to "
+        "holders of the session's token (GET /v1/sessions/{id}/frame.jpg, the viewer's video); "
+        "--no-frame-preview: frames are dropped once processed",
+    )
     log_format: str = Field("json", pattern="^(json|text)$", description="json or text logs")
 
     @field_validator("api_keys", "zenoh_listen", "zenoh_connect", mode="before")

@@ -26,7 +26,7 @@ def guarded(
 ) -> Iterator[LiveServer]:
     srv = LiveServer(
         tmp_path_factory.mktemp("guarded"), "--api-key", KEY, "--max-sessions", "2",
-        "--max-frame-bytes", "400000", "--max-clip-bytes", "200000",
+        "--max-frame-bytes", "400000", "--max-clip-bytes", "200000", "--no-frame-preview",
     )  # fmt: skip
     srv.start()
     yield srv
@@ -85,6 +85,12 @@ def test_api_key_required(guarded: LiveServer, vtest_jpegs: list[bytes]) -> None
             )
             err_msg = msgpack.unpackb(ws.recv(timeout=60))
             assert err_msg["code"] == "too_large" and "400000" in err_msg["message"]
+        # The frame preview needs the key too, and --no-frame-preview keeps no frame to show.
+        frame_jpg = f"/v1/sessions/{s['id']}/frame.jpg?token={s['token']}"
+        with httpx.Client(base_url=guarded.url, timeout=60) as anon:
+            assert anon.get(frame_jpg).status_code == 401
+        off = http.get(frame_jpg)
+        assert off.status_code == 404 and "frame preview is off" in off.json()["detail"]
         r = http.post(
             f"/v1/sessions/{s['id']}/frames", content=b"\xff\xd8\xff" + bytes(450_000),
             headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},

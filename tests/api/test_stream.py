@@ -11,8 +11,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import httpx
 import msgpack
+import numpy as np
 from _server import create_session
 from _support.server import LiveServer
 from websockets.sync.client import connect
@@ -142,6 +144,40 @@ def test_http_frame_returns_the_result_of_a_real_image(
         assert len(p["joints_2d"]) == len(p["joints_3d"]) == len(p["confidence"]) == 28
     info = http.get(f"/v1/sessions/{session['id']}").json()
     assert info["frames_processed"] == 1
+
+
+def test_the_last_processed_frame_is_served_as_a_jpeg_to_the_token_holder(
+    http: httpx.Client, shared_data: Path
+) -> None:
+    """The viewer's video: GET /v1/sessions/{id}/frame.jpg is the frame of the latest result,
+    scaled to the asked width, for holders of the session's token only."""
+    path = shared_data / "coco" / "000000196141.jpg"
+    session = create_session(http, width=640, height=429)
+    url, token = f"/v1/sessions/{session['id']}/frame.jpg", {"X-Session-Token": session["token"]}
+    none_yet = http.get(url, headers=token)
+    assert none_yet.status_code == 404 and "no frame yet" in none_yet.json()["detail"]
+    r = http.post(
+        f"/v1/sessions/{session['id']}/frames", content=path.read_bytes(),
+        params={"seq": 41, "timestamp_us": 5},
+        headers={"Content-Type": "image/jpeg", **token},
+    )  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert http.get(url).status_code == 403
+    assert http.get(url, headers={"X-Session-Token": "wrong"}).status_code == 403
+    assert http.get("/v1/sessions/nope/frame.jpg", headers=token).status_code == 404
+    assert http.get(url, params={"width": 8}, headers=token).status_code == 422
+    got = http.get(url, params={"width": 320, "token": session["token"]})
+    assert got.status_code == 200 and got.headers["content-type"] == "image/jpeg"
+    assert got.headers["x-xnect-frame"] == "41" and got.headers["cache-control"] == "no-store"
+    image = cv2.imdecode(np.frombuffer(got.content, np.uint8), cv2.IMREAD_COLOR)
+    frame = cv2.imread(str(path))
+    assert image.shape == (round(429 * 320 / 640), 320, 3)
+    expected = cv2.resize(frame, (320, image.shape[0]), interpolation=cv2.INTER_AREA)
+    assert np.abs(image.astype(int) - expected).mean() < 6  # the same picture, JPEG-coded
+    full = http.get(url, params={"width": 3840}, headers=token)  # never scaled up
+    full_image = cv2.imdecode(np.frombuffer(full.content, np.uint8), cv2.IMREAD_COLOR)
+    assert full_image.shape == frame.shape
+    http.delete(f"/v1/sessions/{session['id']}", headers=token)
 
 
 def test_sessions_crud_and_token(http: httpx.Client) -> None:

@@ -75,7 +75,7 @@ def test_viewer_files_are_served_and_confined(server: LiveServer) -> None:
 
 
 def test_viewer_draws_a_live_session(
-    server: LiveServer, live_session: tuple[Client, object], tmp_path: Path
+    server: LiveServer, live_session: tuple[Client, object], tmp_path: Path, vtest_avi: Path
 ) -> None:
     assert CHROMIUM.exists(), f"{CHROMIUM} missing: apt-get install -y chromium (Debian's)"
     from playwright.sync_api import sync_playwright
@@ -140,6 +140,20 @@ def test_viewer_draws_a_live_session(
             page.mouse.up()
             page.wait_for_timeout(300)
             after = page.evaluate("window.xnectViewer.camera.position.toArray()")
+            # The 2D view shows the session's video under the skeletons of the same frame:
+            # the picture read back at a quarter of the canvas's resolution (grey levels).
+            under = page.wait_for_function(
+                """() => { const v = window.xnectViewer.video();
+                   if (v.drawn === null || v.result !== v.drawn) return null;
+                   const c = document.getElementById('view2d');
+                   const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                   const grey = [];
+                   for (let y = 0; y < c.height; y += 4) for (let x = 0; x < c.width; x += 4) {
+                     const i = 4 * (y * c.width + x);
+                     grey.push(0.299 * d[i] + 0.587 * d[i + 1] + 0.114 * d[i + 2]); }
+                   return { ...v, canvas: [c.width, c.height], grey }; }""",
+                timeout=60_000,
+            ).json_value()  # fmt: skip
             drawn_2d = page.evaluate(
                 """() => { const c = document.getElementById('view2d');
                    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
@@ -165,3 +179,13 @@ def test_viewer_draws_a_live_session(
     # The 3D canvas shows skeletons: saturated palette colours, not just background and grid.
     assert coloured > 300, f"only {coloured} skeleton-coloured pixels in the 3D view"
     assert drawn_2d > 200, f"2D overlay drew only {drawn_2d} pixels"
+    # The video under it is the frame the server reported (vtest.avi, fed in a loop), fetched
+    # at the canvas's width.
+    w, h = under["canvas"]
+    assert (under["width"], under["height"]) == (w, h), under
+    frame = video_frames(vtest_avi, 40)[under["drawn"] % 40]
+    expected = cv2.cvtColor(cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA),
+                            cv2.COLOR_BGR2GRAY)[::4, ::4].astype(float)  # fmt: skip
+    drawn = np.array(under["grey"], float).reshape(expected.shape)
+    similarity = np.corrcoef(drawn.ravel(), expected.ravel())[0, 1]
+    assert similarity > 0.8, f"the 2D view's picture is not the video (correlation {similarity})"

@@ -334,3 +334,26 @@ def test_stage3_of_one_batch_runs_beside_stage1_2_of_the_next() -> None:
     finally:
         gate.set()
         loop.stop()
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_session_keeps_its_last_processed_frame_only_when_asked(keep: bool) -> None:
+    reg = SessionRegistry(max_sessions=2, queue_len=4, keep_last_frame=keep)
+    s = new_session(reg)
+    got = collect(s)
+    loop = InferenceLoop(reg, lambda: RecordingEstimator(), max_batch=8)
+    loop.start()
+    try:
+        wait_for(lambda: loop.ready)
+        frames = [image(7), image(9)]
+        for seq, f in enumerate(frames):
+            reg.submit(s, PendingFrame(seq + 3, seq, f))
+            wait_for(lambda n=seq: len(got) == n + 1)
+            # when the result is out, its frame is the one kept
+            if keep:
+                assert s.last_frame is not None and s.last_frame[0] == seq + 3
+                assert s.last_frame[1] is f
+            else:
+                assert s.last_frame is None
+    finally:
+        loop.stop()

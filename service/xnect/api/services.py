@@ -79,7 +79,8 @@ class Services:
     @classmethod
     def build(cls, settings: Settings, load_estimator: Callable[[], PoseEstimator]) -> Services:
         metrics = Metrics()
-        registry = SessionRegistry(settings.max_sessions, settings.session_queue, metrics)
+        registry = SessionRegistry(settings.max_sessions, settings.session_queue, metrics,
+                                   keep_last_frame=settings.frame_preview)  # fmt: skip
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         store = ClipStore(settings.data_dir)
         store.recover()

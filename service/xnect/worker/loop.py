@@ -243,6 +243,8 @@ class InferenceLoop:
             dropped=session.frames_dropped,
         )
         session.frames_processed += 1
+        if session.keep_last_frame:
+            session.last_frame = (frame.seq, frame.image)
         if self.metrics is not None:  # counted before anyone can see the result
             self.metrics.frames_processed.labels(session.id).inc()
             self.metrics.frame_latency.observe(time.monotonic() - frame.received_mono)

@@ -115,6 +115,7 @@ class LiveSession:
         tracker: SessionTracker,
         queue_len: int,
         stream: PersonStream | None = None,
+        keep_last_frame: bool = False,
     ) -> None:
         self.id = session_id
         self.token = token
@@ -137,6 +138,10 @@ class LiveSession:
         self.frames_failed = 0
         self.in_flight = 0
         self.closed = False
+        # (seq, BGR image) of the last processed frame, where kept (the viewer's video):
+        # replaced whole by the Stage III thread, read by the HTTP threads
+        self.keep_last_frame = keep_last_frame
+        self.last_frame: tuple[int, np.ndarray] | None = None
         self._listeners: dict[int, Listener] = {}
         self._next_listener = 0
         self._clients: set[int] = set()
@@ -184,10 +189,18 @@ class LiveSession:
 class SessionRegistry:
     """All live sessions of one worker, and the frames waiting for inference."""
 
-    def __init__(self, max_sessions: int, queue_len: int, metrics: Metrics | None = None):
+    def __init__(
+        self,
+        max_sessions: int,
+        queue_len: int,
+        metrics: Metrics | None = None,
+        keep_last_frame: bool = False,
+    ) -> None:
+        """keep_last_frame: each session holds its last processed frame (``last_frame``)."""
         self.max_sessions = max_sessions
         self.queue_len = queue_len
         self.metrics = metrics
+        self.keep_last_frame = keep_last_frame
         self._sessions: dict[str, LiveSession] = {}
         self._cond = threading.Condition()
         self._accepting = True
@@ -212,7 +225,7 @@ class SessionRegistry:
             sid = secrets.token_hex(8)
             session = LiveSession(
                 sid, new_token(), camera, ground_plane, options, tracker,
-                self.queue_len, stream,
+                self.queue_len, stream, self.keep_last_frame,
             )  # fmt: skip
             self._sessions[sid] = session
         log.info("session created", extra={"session": sid, "tracker": tracker.kind})

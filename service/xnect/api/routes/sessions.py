@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 
 from xnect.api.deps import ApiKey, OwnedSessionDep, ServicesDep, SessionDep
+from xnect.media import preview_jpeg
 from xnect.wire import ErrorBody, SessionCreate, SessionCreated, SessionList, SessionPublic
 from xnect.worker.decode import FrameError
 from xnect.worker.registry import SessionLimitError, SessionNotFoundError
@@ -72,3 +75,36 @@ def delete_session(session: OwnedSessionDep, services: ServicesDep) -> Response:
     except SessionNotFoundError as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, exc.message) from exc
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{session_id}/frame.jpg",
+    response_class=Response,
+    responses={
+        **ERRORS,
+        200: {"content": {"image/jpeg": {}}, "description": "the last processed frame"},
+        404: {"model": ErrorBody, "description": "unknown session, no frame processed yet, "
+              "or frame preview off"},
+    },
+)  # fmt: skip
+def last_frame(
+    session: OwnedSessionDep,
+    services: ServicesDep,
+    width: Annotated[int, Query(ge=16, le=3840, description="widest JPEG, pixels")] = 480,
+) -> Response:
+    """The session's last processed frame as a JPEG of at most `width` px (needs its token;
+    the viewer's video behind its 2D view). `X-Xnect-Frame`: that frame's `seq`, the `frame`
+    of its result."""
+    if not services.settings.frame_preview:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, "frame preview is off on this worker (XNECT_FRAME_PREVIEW)"
+        )
+    last = session.last_frame
+    if last is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"session {session.id}: no frame yet")
+    seq, image = last
+    return Response(
+        preview_jpeg(image, width),
+        media_type="image/jpeg",
+        headers={"Cache-Control": "no-store", "X-Xnect-Frame": str(seq)},
+    )

@@ -1,5 +1,6 @@
 // xnect live viewer: lists sessions, reads one session's results over its WebSocket (JSON
-// mode) and draws the skeletons in 3D (three.js, orbit camera) and in 2D (image pixels).
+// mode) and draws the skeletons in 3D (three.js, orbit camera) and in 2D (image pixels), over
+// the session's last processed frame (GET …/frame.jpg, a few times a second) when asked.
 //
 // Axes: results are in the camera frame (x right, y down, z forward, metres). three.js is
 // right-handed with y up, so we draw (x, -y, -z): the scene's camera starts where the real
@@ -211,11 +212,57 @@ function visibleJoints() {
 const view2d = $("view2d");
 const g2 = view2d.getContext("2d");
 
-function drawPeople2d(result) {
+// The video: the session's last processed frame, fetched again when the previous fetch is
+// done (at most every 200 ms). Under it the 2D view draws that frame's own result (kept from
+// the stream), so picture and skeletons agree; the 3D view stays on the latest result.
+const noVideo = () => ({ image: null, frame: null, width: 0, height: 0 });
+let video = noVideo();
+let videoDrawn = null; // the frame (seq) of the picture under the 2D view now
+let drawn2d = null; // the frame of the result drawn in the 2D view now
+let videoRun = 0;
+const recent = new Map(); // frame → result, the stream's last 60
+let latest = null;
+
+async function pollVideo(id, token, run) {
+  while (run === videoRun) {
+    const started = performance.now();
+    if ($("video").checked) {
+      const headers = { "X-Session-Token": token };
+      if (apiKey) headers.Authorization = `Bearer ${apiKey}`;
+      try {
+        const path = `v1/sessions/${encodeURIComponent(id)}/frame.jpg?width=${view2d.width}`;
+        const r = await fetch(api(path), { headers, cache: "no-store" });
+        if (r.ok && run === videoRun) {
+          const image = await createImageBitmap(await r.blob());
+          video = { image, frame: Number(r.headers.get("x-xnect-frame")),
+                    width: image.width, height: image.height };
+          if (latest) draw2d();
+        }
+      } catch (_) { /* the next try */ }
+    } else {
+      video = noVideo();
+    }
+    await new Promise((done) => setTimeout(done, Math.max(0, 200 - (performance.now() - started))));
+  }
+}
+
+function draw2d() {
+  const withVideo = video.image !== null && $("video").checked;
+  // the result of the frame under the picture; the latest one until that frame's has come
+  drawPeople2d((withVideo && recent.get(video.frame)) || latest, withVideo);
+}
+
+function drawPeople2d(result, withVideo) {
   const W = view2d.width, H = view2d.height;
   const s = Math.min(W / result.width, H / result.height);
   const ox = (W - result.width * s) / 2, oy = (H - result.height * s) / 2;
   g2.clearRect(0, 0, W, H);
+  videoDrawn = null;
+  drawn2d = result.frame;
+  if (withVideo) {
+    g2.drawImage(video.image, ox, oy, result.width * s, result.height * s);
+    videoDrawn = video.frame;
+  }
   g2.strokeStyle = "#2b323a";
   g2.strokeRect(ox, oy, result.width * s, result.height * s);
   result.people.forEach((person, index) => {
@@ -284,7 +331,10 @@ function onResult(result) {
   }
   lastFloor = result.floor ?? null;
   drawPeople3d(result);
-  drawPeople2d(result);
+  latest = result;
+  recent.set(result.frame, result);
+  if (recent.size > 60) recent.delete(recent.keys().next().value);
+  draw2d();
   frameView(result);
 }
 
@@ -304,6 +354,10 @@ function connect() {
   if (apiKey) url.searchParams.set("api_key", apiKey);
   setState("connecting");
   ws = new WebSocket(url);
+  video = noVideo();
+  recent.clear();
+  latest = null;
+  pollVideo(id, token, ++videoRun);
   ws.onopen = () => { setState("live"); say(`watching ${id}`); };
   ws.onmessage = (ev) => {
     if (typeof ev.data !== "string") return;
@@ -323,6 +377,7 @@ function connect() {
       await getJSON(`v1/sessions/${encodeURIComponent(id)}`);
     } catch (e) {
       if (String(e.message).includes("HTTP 404")) {
+        videoRun += 1; // no more frames to fetch
         setState("ended");
         say(`session ${id} has ended`);
         return;
@@ -346,6 +401,9 @@ $("session-token").value = params.get("token") ?? "";
 window.xnectViewer = {
   counts: () => ({ ...counts }), scene, camera, controls, people, colorOf, visibleJoints, grid,
   floor: () => lastFloor,
+  // the frame (seq) last fetched, its size, and the frame under the 2D view now
+  video: () => ({ frame: video.frame, width: video.width, height: video.height, drawn: videoDrawn,
+                  result: drawn2d }),
 };
 animate();
 try {
