@@ -223,14 +223,15 @@ def load_pins(path: Path = PINS_PATH) -> Pins:
 
 def converter_version(converter: str) -> str:
     """Identity of a converter's code: sha256 of its modules (``convert/<converter>.py`` and
-    its parts ``convert/<converter>_*.py``) and the package's ``__init__``.
+    its parts ``convert/<converter>_*.py``), the ONNX side they share (``onnx_graph.py``) and
+    the package's ``__init__``.
 
     Read from the source files, without importing the converter, so a warm-cache check stays
     cheap; any edit to the converter invalidates the models it built.
     """
     base = Path(__file__).resolve().parent / "convert"
     parts = sorted(base.glob(f"{converter}_*.py"))
-    files = [base / f"{converter}.py", *parts, base / "__init__.py"]
+    files = [base / f"{converter}.py", *parts, base / "onnx_graph.py", base / "__init__.py"]
     h = hashlib.sha256()
     for f in files:
         if f.is_file():

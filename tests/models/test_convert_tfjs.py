@@ -349,34 +349,3 @@ def test_unknown_op_is_named_in_the_error(tmp_path: Path) -> None:
     with pytest.raises(UnsupportedOpError, match="FancyNewOp"):
         convert_tfjs(tmp_path / "model.json", tmp_path / "out.onnx")
     assert not (tmp_path / "out.onnx").exists()
-
-
-def _broadcast_model(const: np.ndarray, x_shape: list[int | str]) -> onnx.ModelProto:
-    x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, x_shape)
-    y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None)
-    graph = onnx.helper.make_graph(
-        [onnx.helper.make_node("Mul", ["x", "c"], ["y"])],
-        "g",
-        [x],
-        [y],
-        initializer=[onnx.numpy_helper.from_array(const, "c")],
-    )
-    return onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 18)])
-
-
-def test_equal_per_channel_constants_become_scalars_only_where_no_shape_changes() -> None:
-    from xnect_models.convert.tfjs import scalar_operands
-
-    half = np.full((1, 1, 1, 3), 0.5, np.float32)
-    model = scalar_operands(_broadcast_model(half, [1, "h", "w", 3]))
-    (c,) = model.graph.initializer
-    assert list(c.dims) == [] and onnx.numpy_helper.to_array(c) == np.float32(0.5)
-    x = np.random.default_rng(0).random((1, 5, 7, 3), np.float32)
-    sess = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    np.testing.assert_array_equal(sess.run(None, {"x": x})[0], x * half)
-    # a constant that would widen the other operand (last axis unknown or 1), or whose values
-    # differ, is left as it is
-    for const, shape in ((half, [1, "h", "w", "c"]), (half, [1, 4, 4, 1]),
-                         (np.array([[[[0.5, 1.0, 0.5]]]], np.float32), [1, 4, 4, 3])):  # fmt: skip
-        kept = scalar_operands(_broadcast_model(const, shape))
-        assert [list(t.dims) for t in kept.graph.initializer] == [[1, 1, 1, 3]]

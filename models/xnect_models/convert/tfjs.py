@@ -18,7 +18,7 @@ Only the ops that the converted graphs use are supported; anything else raises
 
 Three modules: ``tfjs_reader`` (model.json and weights → ``TfjsGraph``), ``tfjs_ops`` (the
 builder and one converter per op) and this one (the graph: node order, transposes cancelled,
-the ONNX model assembled and checked, written).
+the ONNX model assembled, finished and written with ``onnx_graph``, which ``tflite`` shares).
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ import copy
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import onnx
-from onnx import helper, numpy_helper
+from onnx import helper
 
 from xnect_models.cache import atomic_path
+from xnect_models.convert.onnx_graph import finish, value_infos
 from xnect_models.convert.tfjs_ops import (
     _CONVERTERS,
     SlicePlan,
@@ -59,7 +59,6 @@ __all__ = [
     "convert_tfjs",
     "load_tfjs_graph",
     "read_weights",
-    "scalar_operands",
     "strided_slice_plan",
     "tensor_name",
 ]
@@ -176,13 +175,6 @@ def _convert_nodes(b: _Builder, graph: TfjsGraph, order: list[str]) -> None:
         conv(b, node, ins)
 
 
-def _value_infos(model: onnx.ModelProto) -> dict[str, onnx.ValueInfoProto]:
-    inferred = onnx.shape_inference.infer_shapes(model)
-    infos = {vi.name: vi for vi in inferred.graph.value_info}
-    infos.update({vi.name: vi for vi in model.graph.input})
-    return infos
-
-
 def _typed(infos: dict[str, onnx.ValueInfoProto], names: list[str]) -> list[onnx.ValueInfoProto]:
     out = []
     for w in names:
@@ -191,62 +183,6 @@ def _typed(infos: dict[str, onnx.ValueInfoProto], names: list[str]) -> list[onnx
             raise ValueError(f"output {w!r}: ONNX shape inference could not type it")
         out.append(vi)
     return out
-
-
-_BROADCAST_OPS = frozenset({"Add", "Sub", "Mul", "Div"})
-
-
-def _known_dims(info: onnx.ValueInfoProto | None) -> list[int | None] | None:
-    """A value's inferred dimensions (None where symbolic), or None when its shape is unknown."""
-    if info is None or not info.type.tensor_type.HasField("shape"):
-        return None
-    dims = info.type.tensor_type.shape.dim
-    return [d.dim_value if d.HasField("dim_value") else None for d in dims]
-
-
-def _spans(dims: list[int | None] | None, const: tuple[int, ...]) -> bool:
-    """Whether a value of ``dims`` broadcast with a constant of shape ``const`` keeps its shape:
-    every axis where the constant is longer than 1 is known to have that length."""
-    if dims is None or len(dims) < len(const):
-        return False
-    return all(c == 1 or dims[len(dims) - len(const) + i] == c for i, c in enumerate(const))
-
-
-def scalar_operands(model: onnx.ModelProto) -> onnx.ModelProto:
-    """Constant operands of Add/Sub/Mul/Div whose values are all equal become scalars, where the
-    other operand already spans the constant's shape (no output shape changes).
-
-    TFJS writes a per-channel (1, 1, 1, 3) constant for MoveNet's input normalisation although
-    the three channels are equal; ONNX Runtime broadcasts a scalar much faster than a short
-    innermost axis (MoveNet at 256 px, one thread: 23.1 → 20.0 ms). The values computed are
-    identical. Changes ``model`` in place and returns it."""
-    infos = _value_infos(model)
-    inits = {t.name: t for t in model.graph.initializer}
-    scalars: dict[str, str] = {}
-    for node in model.graph.node:
-        if node.op_type not in _BROADCAST_OPS or len(node.input) != 2:
-            continue
-        for k, name in enumerate(node.input):
-            init = inits.get(name)
-            if init is None or len(init.dims) == 0:
-                continue
-            values = numpy_helper.to_array(init)
-            other = _known_dims(infos.get(node.input[1 - k]))
-            if values.size < 2 or not np.all(values == values.flat[0]):
-                continue
-            if not _spans(other, tuple(init.dims)):
-                continue
-            if name not in scalars:
-                scalars[name] = f"{name}/scalar"
-                model.graph.initializer.append(
-                    numpy_helper.from_array(np.array(values.flat[0]), scalars[name])
-                )
-            node.input[k] = scalars[name]
-    used = {i for n in model.graph.node for i in n.input} | {o.name for o in model.graph.output}
-    kept = [t for t in model.graph.initializer if t.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(kept)
-    return model
 
 
 def convert_graph(graph: TfjsGraph, outputs: list[str] | None = None) -> onnx.ModelProto:
@@ -263,10 +199,8 @@ def convert_graph(graph: TfjsGraph, outputs: list[str] | None = None) -> onnx.Mo
         if graph.nodes[_split_tensor(w)[0]]["op"] == "Const":
             b.tensor(w)
     b.nodes = cancel_transposes(b.nodes, set(wanted))
-    out_infos = _typed(_value_infos(_assemble(b, [], inputs)), wanted)
-    model = scalar_operands(_assemble(b, out_infos, inputs))
-    onnx.checker.check_model(model)
-    return model
+    out_infos = _typed(value_infos(_assemble(b, [], inputs)), wanted)
+    return finish(_assemble(b, out_infos, inputs))
 
 
 def convert_tfjs(

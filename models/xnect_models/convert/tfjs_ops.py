@@ -16,6 +16,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from xnect_models.convert.onnx_graph import assemble
 from xnect_models.convert.tfjs_reader import (
     _TF_DTYPES,
     TfjsGraph,
@@ -680,11 +681,5 @@ def _rank_of(b: _Builder, name: str) -> int | None:
 def _assemble(
     b: _Builder, outputs: list[onnx.ValueInfoProto], inputs: list[onnx.ValueInfoProto]
 ) -> onnx.ModelProto:
-    used = {i for n in b.nodes for i in n.input} | {o.name for o in outputs}
-    inits = [t for name, t in b.initializers.items() if name in used]
-    g = helper.make_graph(b.nodes, "tfjs_graph", inputs, outputs, initializer=inits)
-    model = helper.make_model(
-        g, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="xnect_models.convert.tfjs"
-    )
-    model.ir_version = 8
-    return model
+    return assemble(b.nodes, b.initializers.values(), inputs, outputs, name="tfjs_graph",
+                    opset=OPSET, producer="xnect_models.convert.tfjs")  # fmt: skip

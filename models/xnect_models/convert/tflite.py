@@ -26,11 +26,11 @@ from onnx import TensorProto, helper, numpy_helper
 from tflite.utils import BUILTIN_OPCODE2NAME
 
 from xnect_models.cache import atomic_path
+from xnect_models.convert.onnx_graph import assemble, finish, needed_nodes
 
 # BlazePose landmark outputs that the pipeline uses: ld_3d, pose flag, world landmarks.
 LANDMARK_OUTPUTS = ("Identity", "Identity_1", "Identity_4")
 OPSET = 17
-IR_VERSION = 8
 BATCH_DIM = "N"
 
 _TFLITE_DTYPES: dict[int, type[np.generic]] = {
@@ -505,24 +505,6 @@ def _value_info(name: str, shape: tuple[int, ...]) -> onnx.ValueInfoProto:
     return helper.make_tensor_value_info(name, TensorProto.FLOAT, dims)
 
 
-def _prune(
-    nodes: list[onnx.NodeProto], inits: dict[str, np.ndarray], outputs: list[str]
-) -> tuple[list[onnx.NodeProto], dict[str, np.ndarray]]:
-    """Keep only the nodes (and initializers) that the named outputs depend on."""
-    producer = {o: n for n in nodes for o in n.output}
-    needed: set[str] = set()
-    stack = list(outputs)
-    while stack:
-        v = stack.pop()
-        if v in needed:
-            continue
-        needed.add(v)
-        if v in producer:
-            stack.extend(i for i in producer[v].input if i)
-    kept = [n for n in nodes if any(o in needed for o in n.output)]
-    return kept, {k: v for k, v in inits.items() if k in needed}
-
-
 def tflite_to_onnx(
     data: bytes, graph_name: str = "tflite", outputs: Sequence[str] | None = None
 ) -> onnx.ModelProto:
@@ -571,16 +553,11 @@ def tflite_to_onnx(
         src = b.act_in(t.index, False)
         b.nodes.append(helper.make_node("Identity", [src], [t.name], name=f"out_{t.name}"))
         graph_outputs.append(_value_info(t.name, t.shape))
-    nodes, kept_inits = _prune(b.nodes, b.inits, wanted)
-
-    inits = [numpy_helper.from_array(np.asarray(v), k) for k, v in kept_inits.items()]
-    g = helper.make_graph(nodes, graph_name, graph_inputs, graph_outputs, inits)
-    m = helper.make_model(
-        g, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="xnect_models.tflite"
-    )
-    m.ir_version = IR_VERSION
-    onnx.checker.check_model(m)
-    return m
+    nodes = needed_nodes(b.nodes, wanted)
+    used = {i for n in nodes for i in n.input}
+    inits = [numpy_helper.from_array(np.asarray(v), k) for k, v in b.inits.items() if k in used]
+    return finish(assemble(nodes, inits, graph_inputs, graph_outputs, name=graph_name,
+                           opset=OPSET, producer="xnect_models.tflite"))  # fmt: skip
 
 
 def convert_tflite(src: Path, dst: Path, outputs: Sequence[str] | None = None) -> None:
