@@ -649,6 +649,7 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
                 wanted += len(gt)
                 false += len(poses) - len(m.pairs)
             frames = [stills[0]] * max(frames_of(args, 300), 30)  # a still video of the first scene
+            time_tracked(estimator, frames[:5])  # warm-up: this size's shapes, Stage III's kernels
             tracked = time_tracked(estimator, frames, truth=truths[0])
         rows.append({
             "size": [width, height_px], "people": people, "height_px": height,

@@ -357,3 +357,30 @@ def test_a_session_keeps_its_last_processed_frame_only_when_asked(keep: bool) ->
                 assert s.last_frame is None
     finally:
         loop.stop()
+
+
+def test_warm_up_runs_on_the_stage3_thread_before_the_first_frame_and_may_fail() -> None:
+    """The worker warms Stage III (its compiled kernels) at start, on the Stage III thread,
+    and the first frame's Stage III waits for it; a warm-up that fails costs nothing else."""
+    events: list[tuple[str, str]] = []
+    for fails in (False, True):
+        events.clear()
+        reg = SessionRegistry(max_sessions=2, queue_len=4)
+        s = new_session(reg)
+        s.add_listener(lambda out: events.append(("result", threading.current_thread().name)))
+
+        def warm(fails: bool = fails) -> None:
+            time.sleep(0.2)
+            events.append(("warm", threading.current_thread().name))
+            if fails:
+                raise RuntimeError("no cache")
+
+        loop = InferenceLoop(reg, lambda: RecordingEstimator(), max_batch=8, warm_up=warm)
+        loop.start()
+        try:
+            reg.submit(s, PendingFrame(0, 1, image(1)))
+            wait_for(lambda: len(events) == 2)
+        finally:
+            loop.stop()
+        assert [e for e, _ in events] == ["warm", "result"], events
+        assert events[0][1] == events[1][1] and events[0][1].startswith("xnect-stage3")

@@ -18,6 +18,7 @@ from xnect.bus.zenoh_bus import WorkerBus
 from xnect.pipeline.schedule import ScheduleOptions
 from xnect.pipeline.types import PoseEstimator
 from xnect.settings import Settings
+from xnect.tracking.tracker import warm_up
 from xnect.wire import (
     FrameResult,
     SessionCreate,
@@ -92,7 +93,7 @@ class Services:
         )  # fmt: skip
         loop = InferenceLoop(
             registry, load_estimator, metrics, settings.max_batch, runner,
-            batch_window_s=settings.batch_window_ms / 1e3,
+            batch_window_s=settings.batch_window_ms / 1e3, warm_up=warm_up,
         )  # fmt: skip
         limits = Limits(settings.max_frame_bytes, settings.max_width, settings.max_height)
         services = cls(settings, registry, loop, store, runner, metrics, limits)

@@ -827,3 +827,30 @@ class _Placed:
     size: np.ndarray
     root_state: np.ndarray
     root_sd: np.ndarray
+
+
+def warm_up(frames: int = 3) -> None:
+    """Track two made-up people for a few frames, so that the compiled kernels are loaded
+    (numba's on-disk cache, for the array layouts real frames give: about 0.3 s on a process's
+    first tracker update) before a real stream's first frame. The people: the rest skeleton
+    4 m in front of a 640 × 480 camera, 1 m apart, moving a pixel a frame."""
+    width, height = 640, 480
+    camera = Camera.from_fov(width, height)
+    theta = np.zeros((2, NUM_DOFS))
+    theta[:, 0], theta[:, 2] = [-0.5, 0.5], 4.0
+    pos = forward_kinematics(theta, bone_offsets(np.tile(rest_lengths(), (2, 1)))).positions
+    j2d = camera.project(pos)  # (2, J, 2)
+    box = np.concatenate([j2d.min(axis=1) - 10, j2d.max(axis=1) + 10], axis=1)
+    image = np.full((height, width, 3), 128, np.uint8)
+    tracker = Tracker(camera)
+    for i in range(frames):
+        poses = FramePoses(
+            joints_2d=(j2d + i).astype(np.float32),
+            confidence=np.ones((2, NUM_JOINTS), np.float32),
+            joints_3d=(pos - pos[:, :1]).astype(np.float32),
+            boxes=(box + i).astype(np.float32),
+            scores=np.ones(2, np.float32),
+            width=width,
+            height=height,
+        )
+        tracker.update(image, poses, 1 + i * 33_333)

@@ -47,10 +47,13 @@ class InferenceLoop:
         idle_wait_s: float = 0.25,
         batch_window_s: float = 0.0,
         trim_after_s: float = 2.0,
+        warm_up: Callable[[], None] | None = None,
     ) -> None:
         """trim_after_s: after this long without work, the estimator's runtime memory
         (``release_memory``, where it has one) and the freed heap (``HeapTrimmer``) go back to
-        the system: RSS falls back after a load."""
+        the system: RSS falls back after a load. warm_up: run on the Stage III thread at
+        start, while the models load (Stage III's compiled kernels, so the first session's
+        first frame does not wait for them)."""
         self.registry = registry
         self.load_estimator = load_estimator
         self.metrics = metrics
@@ -59,6 +62,7 @@ class InferenceLoop:
         self.idle_wait_s = idle_wait_s
         self.batch_window_s = batch_window_s
         self.trim_after_s = trim_after_s
+        self.warm_up = warm_up
         self.heap = HeapTrimmer()
         self.ready = False
         self.error: str | None = None
@@ -72,7 +76,19 @@ class InferenceLoop:
         self._tracking: Future[None] | None = None  # the batch in Stage III
 
     def start(self) -> None:
+        if self.warm_up is not None:  # the first batch's Stage III waits for it
+            self._tracking = self._stage3.submit(self._warm, self.warm_up)
         self._thread.start()
+
+    @staticmethod
+    def _warm(warm_up: Callable[[], None]) -> None:
+        t0 = time.monotonic()
+        try:
+            warm_up()
+        except Exception:  # a slower first frame, not a broken worker
+            log.exception("Stage III warm-up failed")
+            return
+        log.info("Stage III warmed up in %.2f s", time.monotonic() - t0)
 
     def stop(self, timeout: float = 30.0) -> None:
         """Finish the batch in flight, re-queue the running clip, fail frames still waiting."""
