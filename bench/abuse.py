@@ -171,6 +171,10 @@ def attacks(url: str, jpg: bytes, session: dict[str, Any]) -> list[tuple[str, Ca
         ("seq 2^64-1 on the WebSocket", ws_frame(
             msgpack.packb({"seq": 2**64 - 1, "timestamp_us": 1, "image": jpg}))),
         ("/viewer/%00", lambda: httpx.get(f"{url}/viewer/%00").status_code),
+        ("frame.jpg token %C3%A9", lambda: httpx.get(
+            f"{url}/v1/sessions/{sid}/frame.jpg?token=%C3%A9").status_code),
+        ("frame.jpg width 10^9", lambda: httpx.get(
+            f"{url}/v1/sessions/{sid}/frame.jpg?width=1000000000&token=x").status_code),
         ("garbage frame", lambda: httpx.post(frames, content=b"\x00" * 999, headers=ok_hdr,
                                              timeout=30).status_code),
         ("unknown session", lambda: httpx.post(f"{url}/v1/sessions/0000000000000000/frames",

@@ -73,6 +73,10 @@ def test_non_ascii_tokens_are_403_not_500(
     assert r.status_code == 403, r.text
     r = http.delete(url, headers={"X-Session-Token": b"\xe9\xe9"})
     assert r.status_code == 403, r.text
+    r = http.get(f"{url}/frame.jpg?token=%C3%A9")
+    assert r.status_code == 403, r.text
+    r = http.get(f"{url}/frame.jpg", params={"width": "wide"}, headers={"X-Session-Token": "t"})
+    assert r.status_code in (403, 422), r.text
     with pytest.raises(InvalidStatus) as err:
         connect(f"{live['ws_url']}?token=%C3%A9")
     assert err.value.response.status_code == 403
