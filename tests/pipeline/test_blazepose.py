@@ -390,8 +390,8 @@ def test_batched_call_equals_one_person_at_a_time(
 def test_two_lanes_give_the_one_call_landmarks(
     landmarker: BlazePoseLandmarker, shared_data: Path, h36m: dict[str, Any]
 ) -> None:
-    """A batch split over two concurrent single-threaded lanes gives the people of the
-    one-call batch, in the same order; cat/take keep every field together."""
+    """A batch split over two concurrent single-threaded lanes, in calls of any size, gives
+    the people of the one-call batch, in the same order; cat/take keep every field together."""
     from xnect_models.build import ensure_models
 
     path = ensure_models(None, names=["blazepose_full"])["blazepose_full"]
@@ -399,13 +399,16 @@ def test_two_lanes_give_the_one_call_landmarks(
     so.intra_op_num_threads = 1
     lane = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
     laned = BlazePoseLandmarker(landmarker.session, lane_session=lane, lanes=2)
+    # one crop per call (a lane's crops in several calls, as CPU_CHUNK splits a crowd's)
+    chunked = BlazePoseLandmarker(landmarker.session, chunk=1, lane_session=lane, lanes=2)
     frames = _h36m_frames(shared_data, h36m)
     one, _, _ = _run_frames(landmarker, frames)
-    two, _, _ = _run_frames(laned, frames)
-    assert len(one) == len(two) == len(frames) >= 3
-    np.testing.assert_allclose(two.landmarks_2d, one.landmarks_2d, atol=0.05)
-    np.testing.assert_allclose(two.world, one.world, atol=1e-4)
-    np.testing.assert_allclose(two.pose_flag, one.pose_flag, atol=1e-4)
+    for other in (laned, chunked):
+        two, _, _ = _run_frames(other, frames)
+        assert len(one) == len(two) == len(frames) >= 3
+        np.testing.assert_allclose(two.landmarks_2d, one.landmarks_2d, atol=0.05)
+        np.testing.assert_allclose(two.world, one.world, atol=1e-4)
+        np.testing.assert_allclose(two.pose_flag, one.pose_flag, atol=1e-4)
     back = LandmarkBatch.cat([one.take(np.array([2])), one.take(np.array([0, 1]))])
     np.testing.assert_array_equal(back.aux_2d, one.aux_2d[[2, 0, 1]])
     np.testing.assert_array_equal(back.visibility, one.visibility[[2, 0, 1]])

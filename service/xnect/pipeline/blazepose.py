@@ -373,17 +373,22 @@ class BlazePoseLandmarker:
     """
 
     LD_3D, POSE_FLAG, WORLD_3D = "Identity", "Identity_1", "Identity_4"
+    # Crops per call: a GPU wants large batches; on a CPU, small ones run faster per crop
+    # (each lane's batch stays in the caches): 2 cores, two lanes, 12 crops 46 → 38 ms, 24
+    # crops 111 → 87 ms with 2 instead of 16 (2-6 crops: the same); a tracked crowd of 12
+    # at 1280×720 +10-16 %, of 24 +18-28 % (2026-12-20).
+    DEVICE_CHUNK, CPU_CHUNK = 16, 2
 
     def __init__(
         self,
         session: ort.InferenceSession,
-        chunk: int = 16,
+        chunk: int = DEVICE_CHUNK,
         lane_session: ort.InferenceSession | None = None,
         lanes: int = 1,
     ) -> None:
-        """chunk: crops per ONNX call at most; the runtime's memory arena keeps the peak of
-        the largest batch it ever ran, so an unbounded batch (8 frames of a crowd) would
-        hold hundreds of MB for good (a larger batch gains nothing on a CPU).
+        """chunk: crops per ONNX call at most (``DEVICE_CHUNK``, ``CPU_CHUNK``); the
+        runtime's memory arena keeps the peak of the largest batch it ever ran, so an
+        unbounded batch (8 frames of a crowd) would hold hundreds of MB for good.
 
         lanes, lane_session: a batch of two or more crops is split into ``lanes`` parts run
         at the same time on ``lane_session`` (the same model with one intra-op thread per

@@ -58,6 +58,7 @@ def load_default_estimator(
     """Build the models on first use (fetch/convert/verify/cache), then load them."""
     from xnect_models.build import ensure_models
 
+    from xnect.pipeline.accel import on_device
     from xnect.pipeline.blazepose import BlazePoseLandmarker
     from xnect.pipeline.movenet import MoveNetMultiPose
     from xnect.pipeline.perframe import (
@@ -80,5 +81,8 @@ def load_default_estimator(
     landmarks = make_session(path, opts, fixed_shapes=True)  # ≤ 16 crops a call: few shapes
     lanes, per_lane = landmark_lanes(opts, landmarks)
     lane = make_session(path, opts, fixed_shapes=True, threads=per_lane) if lanes > 1 else None
-    landmarker = BlazePoseLandmarker(landmarks, lane_session=lane, lanes=lanes)
+    chunk = (
+        BlazePoseLandmarker.DEVICE_CHUNK if on_device(landmarks) else BlazePoseLandmarker.CPU_CHUNK
+    )
+    landmarker = BlazePoseLandmarker(landmarks, chunk=chunk, lane_session=lane, lanes=lanes)
     return DefaultEstimator(PersonProposer(detector, opts.proposals), landmarker, opts)
