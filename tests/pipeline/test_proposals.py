@@ -238,3 +238,25 @@ def test_a_lost_person_is_looked_for_where_it_was() -> None:
     assert near.any() and not near.all()
     hit = grid[near]
     assert np.all((hit[:, 0] < 640) & (hit[:, 2] > 560) & (hit[:, 1] < 340) & (hit[:, 3] > 260))
+
+
+def test_passes_in_lanes_propose_what_one_pass_after_another_does(
+    estimator: Any, tmp_path: Path
+) -> None:
+    """A frame's proposal passes run two at a time (the default estimator's CPU lanes) give
+    the same people, in the same order, as the passes one after another."""
+    from xnect.pipeline.proposals import PersonProposer
+
+    subprocess.run(
+        [sys.executable, str(CROWD_SCENE), str(tmp_path), "--people", "12", "--height", "90",
+         "--size", "1280x720", "--scenes", "1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    (image,) = sorted(tmp_path.glob("*.jpg")) or sorted(tmp_path.glob("*.png"))
+    frame = cv2.imread(str(image))
+    detector, options = estimator.proposer.detector, estimator.proposer.options
+    laned, serial = PersonProposer(detector, options, lanes=2), PersonProposer(detector, options)
+    a, b = laned.propose(frame, FULL), serial.propose(frame, FULL)
+    assert len(a) >= 10
+    for field in ("keypoints", "scores", "boxes", "person_scores"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))

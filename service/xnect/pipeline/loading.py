@@ -76,13 +76,16 @@ def load_default_estimator(
         from xnect_models.fp16 import ensure_fp16
 
         paths = {name: ensure_fp16(path) for name, path in paths.items()}
-    detector = MoveNetMultiPose(make_session(paths["movenet_multipose"], opts))
     path = paths[f"blazepose_{opts.landmarks}"]
     landmarks = make_session(path, opts, fixed_shapes=True)  # ≤ 16 crops a call: few shapes
     lanes, per_lane = landmark_lanes(opts, landmarks)
     lane = make_session(path, opts, fixed_shapes=True, threads=per_lane) if lanes > 1 else None
+    # MoveNet in the same lanes: a frame's passes two at a time on a single-threaded session
+    threads = per_lane if lanes > 1 else None
+    detector = MoveNetMultiPose(make_session(paths["movenet_multipose"], opts, threads=threads))
     chunk = (
         BlazePoseLandmarker.DEVICE_CHUNK if on_device(landmarks) else BlazePoseLandmarker.CPU_CHUNK
     )
     landmarker = BlazePoseLandmarker(landmarks, chunk=chunk, lane_session=lane, lanes=lanes)
-    return DefaultEstimator(PersonProposer(detector, opts.proposals), landmarker, opts)
+    proposer = PersonProposer(detector, opts.proposals, lanes=lanes)
+    return DefaultEstimator(proposer, landmarker, opts)

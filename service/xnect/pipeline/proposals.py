@@ -21,6 +21,7 @@ Measured on 1280×720 crowd scenes (``bench/crowd.py``; the figures are in the p
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -178,12 +179,20 @@ def shifted(people: MoveNetPeople, dx: float, dy: float) -> MoveNetPeople:
 class PersonProposer:
     """The proposal stage: MoveNet passes chosen by a ``ProposalPlan``, merged per frame.
 
-    detector: the MoveNet model (each pass gives its own input size and threshold).
+    detector: the MoveNet model (each pass gives its own input size and threshold); lanes:
+    the passes of a frame (the whole frame, tiles) run this many at a time, each on one of
+    the detector session's calls at once (on a CPU, a single-threaded session in two lanes:
+    MoveNet's small operations parallelise poorly inside a call; 12 tiles 177 → 140 ms).
     """
 
-    def __init__(self, detector: MoveNetMultiPose, options: ProposalOptions) -> None:
+    def __init__(
+        self, detector: MoveNetMultiPose, options: ProposalOptions, lanes: int = 1
+    ) -> None:
+        if lanes < 1:
+            raise ValueError(f"lanes: expected ≥ 1, got {lanes}")
         self.detector = detector
         self.options = options
+        self._pool = ThreadPoolExecutor(lanes, "proposal-lanes") if lanes > 1 else None
 
     def propose(
         self, frame_bgr: np.ndarray, plan: ProposalPlan = FULL, followed: np.ndarray | None = None
@@ -194,10 +203,10 @@ class PersonProposer:
         ``FramePoses.regions``); a tile of a sweep that lies inside one of them is skipped
         (it shows that person, followed already)."""
         o = self.options
-        found: list[MoveNetPeople] = []
+        passes: list[tuple[np.ndarray, int, int, int]] = []  # image, input side, its x0, y0
         h, w = frame_bgr.shape[:2]
         if plan.whole:
-            found.append(self._detect(frame_bgr, o.glance_side if plan.glance else o.whole_side))
+            passes.append((frame_bgr, o.glance_side if plan.glance else o.whole_side, 0, 0))
         grid = tile_grid(w, h, o)
         chosen = np.asarray(plan.tiles(len(grid)), dtype=np.int64)
         if plan.sweep is not None and followed is not None and len(followed) and len(chosen):
@@ -207,9 +216,14 @@ class PersonProposer:
             chosen = np.union1d(chosen, near)
         for t in chosen:
             x0, y0, x1, y1 = (int(v) for v in grid[t])
-            tile = np.ascontiguousarray(frame_bgr[y0:y1, x0:x1])
-            found.append(shifted(self._detect(tile, o.tile), x0, y0))
-        return merge_people(found, o.same)
+            passes.append((np.ascontiguousarray(frame_bgr[y0:y1, x0:x1]), o.tile, x0, y0))
+
+        def run(p: tuple[np.ndarray, int, int, int]) -> MoveNetPeople:
+            return shifted(self._detect(p[0], p[1]), p[2], p[3])
+
+        if self._pool is None or len(passes) < 2:
+            return merge_people([run(p) for p in passes], o.same)
+        return merge_people(list(self._pool.map(run, passes)), o.same)
 
     def _detect(self, image: np.ndarray, long_side: int) -> MoveNetPeople:
         return self.detector.detect(image, long_side, self.options.min_score)
