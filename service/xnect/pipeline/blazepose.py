@@ -121,37 +121,12 @@ def _pair_distance(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid.all(axis=1), d, 0.0)
 
 
-def rois_from_keypoints(
-    keypoints: np.ndarray,
-    scores: np.ndarray,
-    width: int,
-    height: int,
-    min_score: float = 0.2,
-) -> Rois:
-    """Person regions from COCO-17 keypoints (MoveNet order), like MediaPipe's pose ROI.
-
-    keypoints: (P, 17, 2) px (x, y) in the frame; scores: (P, 17) in [0, 1]; keypoints scoring
-    below ``min_score`` are ignored (all are used for a person with fewer than 2 above it).
-    Centre = hip centre; rotation = 90° − angle of the hip → shoulder-centre vector, so that
-    the body is upright in the crop; side = 2 × full-body radius × 1.25. Missing hips (or
-    shoulders) are extrapolated along the body axis from the other end of the torso, using
-    typical body proportions; a person without hips and shoulders gets an upright box around
-    its keypoints, and one without any finite keypoint the whole frame (``width`` ×
-    ``height`` px). Regions may extend beyond the frame (the crop pads with zeros).
-    """
-    keypoints = np.asarray(keypoints, dtype=np.float64)
-    scores = np.asarray(scores, dtype=np.float64)
-    _check("keypoints", keypoints, (None, 17, 2))
-    _check("scores", scores, (keypoints.shape[0], 17))
-    if width <= 0 or height <= 0:
-        raise ValueError(f"width, height: expected positive frame size, got {width}, {height}")
-    if len(keypoints) == 0:
-        return Rois.empty()
-    valid = (scores >= min_score) & np.isfinite(keypoints).all(axis=-1)
-    few = valid.sum(axis=1) < 2
-    valid[few] = np.isfinite(keypoints[few]).all(axis=-1)
-    kp = np.where(valid[..., None], keypoints, 0.0)
-
+def _torso_axis(kp: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each person's body centre (P, 2) px and torso vector (P, 2) px, hip centre → shoulder
+    centre, from COCO-17 keypoints (P, 17, 2) where valid (P, 17); a missing end of the torso
+    is extrapolated from the other along the body's up direction (shoulders → face, knees →
+    hips, else the frame's up) with typical proportions. has_torso (P,): hips or shoulders
+    seen (else centre and vector are 0)."""
     hip_c, hip_ok = _masked_mean(kp[:, _C_HIPS], valid[:, _C_HIPS])
     sh_c, sh_ok = _masked_mean(kp[:, _C_SHOULDERS], valid[:, _C_SHOULDERS])
     face_c, face_ok = _masked_mean(kp[:, _C_FACE], valid[:, _C_FACE])
@@ -186,6 +161,41 @@ def rois_from_keypoints(
     up = np.where(only_sh[:, None], fallback_up * torso_from_shoulders[:, None], up)
     center = np.where(only_hip[:, None], hip_c, center)
     up = np.where(only_hip[:, None], fallback_up * torso_from_hips[:, None], up)
+    return center, up, hip_ok | sh_ok
+
+
+def rois_from_keypoints(
+    keypoints: np.ndarray,
+    scores: np.ndarray,
+    width: int,
+    height: int,
+    min_score: float = 0.2,
+) -> Rois:
+    """Person regions from COCO-17 keypoints (MoveNet order), like MediaPipe's pose ROI.
+
+    keypoints: (P, 17, 2) px (x, y) in the frame; scores: (P, 17) in [0, 1]; keypoints scoring
+    below ``min_score`` are ignored (all are used for a person with fewer than 2 above it).
+    Centre = hip centre; rotation = 90° − angle of the hip → shoulder-centre vector, so that
+    the body is upright in the crop; side = 2 × full-body radius × 1.25. Missing hips (or
+    shoulders) are extrapolated along the body axis from the other end of the torso, using
+    typical body proportions; a person without hips and shoulders gets an upright box around
+    its keypoints, and one without any finite keypoint the whole frame (``width`` ×
+    ``height`` px). Regions may extend beyond the frame (the crop pads with zeros).
+    """
+    keypoints = np.asarray(keypoints, dtype=np.float64)
+    scores = np.asarray(scores, dtype=np.float64)
+    _check("keypoints", keypoints, (None, 17, 2))
+    _check("scores", scores, (keypoints.shape[0], 17))
+    if width <= 0 or height <= 0:
+        raise ValueError(f"width, height: expected positive frame size, got {width}, {height}")
+    if len(keypoints) == 0:
+        return Rois.empty()
+    valid = (scores >= min_score) & np.isfinite(keypoints).all(axis=-1)
+    few = valid.sum(axis=1) < 2
+    valid[few] = np.isfinite(keypoints[few]).all(axis=-1)
+    kp = np.where(valid[..., None], keypoints, 0.0)
+
+    center, up, has_torso = _torso_axis(kp, valid)
     torso = np.linalg.norm(up, axis=1)
 
     # Full-body radius around the centre.
@@ -196,7 +206,7 @@ def rois_from_keypoints(
     size = 2.0 * radius * ROI_SCALE
 
     # No torso at all: an upright box around the keypoints.
-    none = (~(hip_ok | sh_ok) | (torso < 1e-6)) & valid.any(axis=1)
+    none = (~has_torso | (torso < 1e-6)) & valid.any(axis=1)
     if np.any(none):
         pts = np.where(valid[..., None], kp, np.nan)[none]
         lo, hi = np.nanmin(pts, axis=1), np.nanmax(pts, axis=1)

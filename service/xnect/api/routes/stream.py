@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import Callable
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, status
@@ -21,10 +22,17 @@ from xnect.api.deps import (
     session_token_problem,
 )
 from xnect.api.routes.sessions import ERRORS
+from xnect.api.services import Services
 from xnect.security import MAX_INT64
 from xnect.wire import ErrorBody, FrameResult, StreamError
 from xnect.worker.decode import FrameError, decode_frame_in, decode_image, parse_frame_message
-from xnect.worker.registry import FrameNotProcessedError, Outgoing, SessionNotFoundError, now_us
+from xnect.worker.registry import (
+    FrameNotProcessedError,
+    LiveSession,
+    Outgoing,
+    SessionNotFoundError,
+    now_us,
+)
 
 log = logging.getLogger("xnect.api.stream")
 
@@ -121,88 +129,129 @@ async def stream(
     Auth: API key (Authorization: Bearer or ?api_key=) when the worker requires one, and the
     session token (X-Session-Token header or ?token=)."""
     services = get_services(websocket)
-    problem = api_key_problem(websocket, services)
-    if problem is not None:
-        await _deny(websocket, status.HTTP_401_UNAUTHORIZED, problem)
-        return
-    try:
-        session = services.registry.get(session_id)
-    except SessionNotFoundError as exc:
-        await _deny(websocket, status.HTTP_404_NOT_FOUND, exc.message)
-        return
-    problem = session_token_problem(websocket, session)
-    if problem is not None:
-        await _deny(websocket, status.HTTP_403_FORBIDDEN, problem)
+    session = await _admit(websocket, services, session_id)
+    if session is None:
         return
     await websocket.accept()
-    as_json = format == "json"
-    loop = asyncio.get_running_loop()
-    queue: asyncio.Queue[Outgoing | None] = asyncio.Queue(maxsize=WS_SEND_QUEUE)
-
-    def put(out: Outgoing | None) -> None:
-        if queue.full():  # a slow reader loses the oldest results, never blocks the worker
-            queue.get_nowait()
-        queue.put_nowait(out)
-
-    def listener(out: Outgoing) -> None:
-        loop.call_soon_threadsafe(put, out)
-
-    async def sender() -> None:
-        try:
-            await send_all()
-        except (WebSocketDisconnect, RuntimeError):  # the client went away
-            return
-
-    async def send_all() -> None:
-        while True:
-            out = await queue.get()
-            if out is None:
-                return
-            if as_json:
-                await websocket.send_text(out.json)
-            else:
-                await websocket.send_bytes(out.msgpack)
-            if out.model.type == "error" and out.model.code == "session_closed":
-                await websocket.close(code=4410, reason=out.model.message[:120])
-                return
+    out = _Outbox(websocket, as_json=format == "json")
+    key = session.add_listener(out.listener)
+    send_task = asyncio.create_task(out.run())
 
     def error(code: str, message: str, frame: int | None = None) -> None:
         services.reject(code)
-        put(Outgoing(StreamError(session_id=session.id, frame=frame, code=code, message=message)))
+        out.put(Outgoing(StreamError(session_id=session.id, frame=frame, code=code,
+                                     message=message)))  # fmt: skip
 
-    key = session.add_listener(listener)
-    send_task = asyncio.create_task(sender())
     try:
-        while not send_task.done():
-            msg = await websocket.receive()
-            if msg["type"] == "websocket.disconnect":
-                break
-            data = msg.get("bytes")
-            if data is None:
-                error("bad_message", "text message: expected a binary msgpack frame (FrameIn)")
-                continue
-            seq: int | None = None
-            try:
-                frame = parse_frame_message(data, services.limits)
-                seq = frame.seq
-                image = await asyncio.to_thread(decode_frame_in, frame, services.limits)
-                services.submit(session, image, frame.seq, frame.timestamp_us)
-            except FrameError as exc:
-                error(exc.code, exc.message, seq)
-            except FrameNotProcessedError as exc:
-                error(exc.code, exc.message, seq)
-                break
+        await _receive_frames(websocket, services, session, error, send_task)
     except WebSocketDisconnect:
         pass
     finally:
         session.remove_listener(key)
         session.touch()
-        if not send_task.done():
-            put(None)
-            try:
-                await asyncio.wait_for(send_task, 2.0)
-            except (TimeoutError, Exception):
-                send_task.cancel()
+        await out.finish(send_task)
         if websocket.client_state == WebSocketState.CONNECTED:
             with contextlib.suppress(RuntimeError):
                 await websocket.close()
+
+
+async def _admit(websocket: WebSocket, services: Services, session_id: str) -> LiveSession | None:
+    """The stream's session, once the API key (where required) and the session token pass;
+    else the refusal is sent (401, 404, 403) and None returned."""
+    problem = api_key_problem(websocket, services)
+    if problem is not None:
+        await _deny(websocket, status.HTTP_401_UNAUTHORIZED, problem)
+        return None
+    try:
+        session = services.registry.get(session_id)
+    except SessionNotFoundError as exc:
+        await _deny(websocket, status.HTTP_404_NOT_FOUND, exc.message)
+        return None
+    problem = session_token_problem(websocket, session)
+    if problem is not None:
+        await _deny(websocket, status.HTTP_403_FORBIDDEN, problem)
+        return None
+    return session
+
+
+class _Outbox:
+    """A stream's way out: the session's results (``listener``, from the worker's threads)
+    and this stream's errors (``put``) through a queue of ``WS_SEND_QUEUE`` to the socket. A
+    slow reader loses the oldest messages; the worker never waits for it."""
+
+    def __init__(self, websocket: WebSocket, as_json: bool) -> None:
+        self.websocket = websocket
+        self.as_json = as_json
+        self.loop = asyncio.get_running_loop()
+        self.queue: asyncio.Queue[Outgoing | None] = asyncio.Queue(maxsize=WS_SEND_QUEUE)
+
+    def put(self, out: Outgoing | None) -> None:
+        """On the event loop: queue a message (None: the end), dropping the oldest if full."""
+        if self.queue.full():
+            self.queue.get_nowait()
+        self.queue.put_nowait(out)
+
+    def listener(self, out: Outgoing) -> None:
+        """The session's listener (any thread)."""
+        self.loop.call_soon_threadsafe(self.put, out)
+
+    async def run(self) -> None:
+        """Send until the end or until the client goes away."""
+        try:
+            await self._send_all()
+        except (WebSocketDisconnect, RuntimeError):  # the client went away
+            return
+
+    async def _send_all(self) -> None:
+        while True:
+            out = await self.queue.get()
+            if out is None:
+                return
+            if self.as_json:
+                await self.websocket.send_text(out.json)
+            else:
+                await self.websocket.send_bytes(out.msgpack)
+            if out.model.type == "error" and out.model.code == "session_closed":
+                await self.websocket.close(code=4410, reason=out.model.message[:120])
+                return
+
+    async def finish(self, send_task: asyncio.Task[None]) -> None:
+        """Send what is queued (at most 2 s more), then stop."""
+        if send_task.done():
+            return
+        self.put(None)
+        try:
+            await asyncio.wait_for(send_task, 2.0)
+        except (TimeoutError, Exception):
+            send_task.cancel()
+
+
+async def _receive_frames(
+    websocket: WebSocket,
+    services: Services,
+    session: LiveSession,
+    error: Callable[[str, str, int | None], None],
+    send_task: asyncio.Task[None],
+) -> None:
+    """Frames in until the client leaves (or its results can no longer be sent): each one
+    parsed, decoded off the event loop and queued for inference; a bad one answered by
+    ``error`` (the stream goes on), a session that stops taking frames ends it."""
+    while not send_task.done():
+        msg = await websocket.receive()
+        if msg["type"] == "websocket.disconnect":
+            return
+        data = msg.get("bytes")
+        if data is None:
+            error("bad_message", "text message: expected a binary msgpack frame (FrameIn)", None)
+            continue
+        seq: int | None = None
+        try:
+            frame = parse_frame_message(data, services.limits)
+            seq = frame.seq
+            image = await asyncio.to_thread(decode_frame_in, frame, services.limits)
+            services.submit(session, image, frame.seq, frame.timestamp_us)
+        except FrameError as exc:
+            error(exc.code, exc.message, seq)
+        except FrameNotProcessedError as exc:
+            error(exc.code, exc.message, seq)
+            return
