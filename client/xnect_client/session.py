@@ -366,7 +366,8 @@ class Session:
             down_since = time.monotonic()
 
     async def _wait_and_recover(self, exc: BaseException, down_since: float) -> None:
-        """Sleep a backoff step, then re-create the session if the server forgot it."""
+        """Sleep a backoff step; once the worker is ready again (models loaded), re-create
+        the session if the server forgot it."""
         if (
             self.give_up_after_s is not None
             and time.monotonic() - down_since > self.give_up_after_s
@@ -382,6 +383,10 @@ class Session:
         self._moved.clear()
         if self._closed.is_set():
             return
+        try:  # a restarted worker answers before its models are loaded: wait for them
+            await asyncio.to_thread(self._client.ready)
+        except XnectError:
+            return  # still loading, or still down: next round
         try:
             await asyncio.to_thread(self._client.get_session, self.id)
         except NotFoundError:

@@ -268,7 +268,8 @@ def test_cli_stream_a_video_to_jsonl_and_vmc(server: LiveServer, short_clip: Pat
 
 def test_stream_resumes_after_a_server_restart(server: LiveServer, frames: list[np.ndarray]
                                                ) -> None:  # fmt: skip
-    """Restart the server mid-stream: the session is re-created and results flow again."""
+    """Restart the server mid-stream: the session is re-created once the new worker is
+    ready, and results flow again."""
     h, w = frames[0].shape[:2]
     stop = threading.Event()
     reconnected = threading.Event()
@@ -300,6 +301,8 @@ def test_stream_resumes_after_a_server_restart(server: LiveServer, frames: list[
             feeder.join(10)
             session.close()
     assert session.reconnects >= 1 and session.recreated >= 1
+    # it came back once the new worker's models were loaded: no frame was refused
+    assert not [e for e in session.errors if e.code == "not_ready"], list(session.errors)
     assert session.id != first_id and all(r.session_id == session.id for r in after)
     assert min(r.frame for r in after) > max(r.frame for r in before)  # sequence goes on
     for r in before + after:

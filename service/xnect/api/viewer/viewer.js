@@ -234,6 +234,7 @@ async function pollVideo(id, token, run) {
         const r = await fetch(api(path), { headers, cache: "no-store" });
         if (r.ok && run === videoRun) {
           const image = await createImageBitmap(await r.blob());
+          video.image?.close(); // the previous picture's memory, now
           video = { image, frame: Number(r.headers.get("x-xnect-frame")),
                     width: image.width, height: image.height };
           if (latest) draw2d();
