@@ -668,7 +668,8 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
 # --- sessions through the real server --------------------------------------------------------
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A free TCP port on 127.0.0.1 (for a worker this process starts)."""
     import socket
 
     with socket.socket() as s:
@@ -811,7 +812,7 @@ def bench_sessions(args: argparse.Namespace) -> dict[str, Any]:
     jpeg = _jpeg(frame)
     levels = parse_counts(getattr(args, "sessions", None) or "1,2,4,8")
     seconds = float(getattr(args, "seconds", None) or 5.0)
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     env = {}
     opts = estimator_options(args)
