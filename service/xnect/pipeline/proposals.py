@@ -14,8 +14,8 @@ complete one. ``ProposalPlan`` says which of these passes a frame runs; ``Person
 (per stream, ``schedule.py``) chooses it, so that a tracked video runs the expensive tiles
 only as a slow sweep while every known person is followed from its previous-frame region.
 
-Measured on 1280×720 crowd scenes (``bench/crowd.py``; the figures are in the pipeline notes,
-``service/xnect/pipeline/README.md``).
+Measured on 1280×720 crowd scenes (``xnect bench crowd``; the figures are in the pipeline
+notes, ``service/xnect/pipeline/README.md``).
 """
 
 from __future__ import annotations
@@ -180,9 +180,9 @@ class PersonProposer:
     """The proposal stage: MoveNet passes chosen by a ``ProposalPlan``, merged per frame.
 
     detector: the MoveNet model (each pass gives its own input size and threshold); lanes:
-    the passes of a frame (the whole frame, tiles) run this many at a time, each on one of
-    the detector session's calls at once (on a CPU, a single-threaded session in two lanes:
-    MoveNet's small operations parallelise poorly inside a call; 12 tiles 177 → 140 ms).
+    how many of a frame's passes (the whole frame, its tiles) run at once, as concurrent
+    calls of the detector's session (on a CPU: two, on a single-threaded session; MoveNet's
+    small operations parallelise poorly inside one call: 12 tiles 177 → 140 ms).
     """
 
     def __init__(
