@@ -233,13 +233,13 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     """Stage I–III over the video as `xnect process` runs it → floor and root motion."""
     from xnect.media import iter_frames, probe
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
-    from xnect.settings import Settings
+
+    from xnect_bench.runtime import runtime_settings
 
     info = probe(path)
     first = next(iter_frames(path))
     height, width = first.image.shape[:2]
-    settings = Settings.model_validate({"host": "127.0.0.1"})
-    stream = PersonStream(ScheduleOptions.from_settings(settings))
+    stream = PersonStream(ScheduleOptions.from_settings(runtime_settings()))
     cam = Camera.from_fov(width, height, fov_deg)
     trackers = {
         "floor": Tracker(cam),
@@ -278,9 +278,9 @@ def main(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
             from xnect_bench.runtime import _cache, estimator_options
 
             estimator = load_default_estimator(_cache(args), estimator_options(args))
-        from xnect.settings import Settings
+        from xnect_bench.runtime import runtime_settings
 
-        fov = Settings.model_validate({"host": "127.0.0.1"}).default_fov_deg
+        fov = runtime_settings().default_fov_deg
         out["video"] = video(path, estimator, fov)
     else:
         out["video"] = {"skipped": f"{path} not found (Debian's opencv-doc has vtest.avi)"}

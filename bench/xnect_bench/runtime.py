@@ -186,17 +186,26 @@ def bench_pipeline(args: argparse.Namespace) -> dict[str, Any]:
 # --- options shared by the benchmarks -----------------------------------------------------
 
 
+def runtime_settings() -> Any:
+    """The worker's ``Settings`` from XNECT_* (as `xnect process` reads them; serving
+    nothing, so loopback)."""
+    from xnect.settings import Settings
+
+    return Settings.model_validate({"host": "127.0.0.1"})
+
+
 def estimator_options(args: argparse.Namespace) -> Any:
-    """EstimatorOptions from --providers / --precision / --threads / --landmarks, falling back
-    to XNECT_PROVIDERS, XNECT_PRECISION and XNECT_INFERENCE_THREADS."""
+    """EstimatorOptions from --providers / --precision / --threads / --landmarks, else the
+    runtime's settings (XNECT_PROVIDERS, XNECT_PRECISION, XNECT_INFERENCE_THREADS)."""
     from xnect.pipeline.accel import parse_providers
     from xnect.pipeline.perframe import EstimatorOptions
 
-    providers = getattr(args, "providers", None) or os.environ.get("XNECT_PROVIDERS")
-    precision = getattr(args, "precision", None) or os.environ.get("XNECT_PRECISION", "fp32")
+    settings = runtime_settings()
+    providers = getattr(args, "providers", None) or settings.providers
+    precision = getattr(args, "precision", None) or settings.precision
     threads = getattr(args, "threads", None)
     if threads is None:
-        threads = int(os.environ.get("XNECT_INFERENCE_THREADS", "0") or 0)
+        threads = settings.inference_threads
     landmarks = getattr(args, "landmarks", None) or "full"
     return EstimatorOptions(
         providers=parse_providers(providers),
@@ -218,7 +227,8 @@ def parse_counts(text: str) -> list[int]:
 
 
 def _cache(args: argparse.Namespace) -> Path | None:
-    c = getattr(args, "cache_dir", None) or os.environ.get("XNECT_CACHE_DIR")
+    """--cache-dir, else the runtime's (XNECT_CACHE_DIR), else None: the default cache."""
+    c = getattr(args, "cache_dir", None) or runtime_settings().cache_dir
     return Path(c) if c else None
 
 
@@ -440,7 +450,7 @@ def bench_venv_python(cache: Path | None, create: bool = True) -> Path:
     opencv-python-headless."""
     import platformdirs
 
-    root = cache or Path(os.environ.get("XNECT_CACHE_DIR") or platformdirs.user_cache_dir("xnect"))
+    root = cache or Path(runtime_settings().cache_dir or platformdirs.user_cache_dir("xnect"))
     venv = root / "bench-venv"
     python = venv / "bin" / "python"
     marker = venv / ".mediapipe-ok"
@@ -526,10 +536,9 @@ def time_tracked(
     from xnect.media import Frame
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
     from xnect.process import frame_results, stage3_tracker
-    from xnect.settings import Settings
     from xnect.skeleton import COCO_INDEX
 
-    settings = Settings.model_validate({"host": "127.0.0.1"})  # XNECT_* as `xnect process`
+    settings = runtime_settings()
     h, w = frames[0].shape[:2]
     stream = PersonStream(ScheduleOptions.from_settings(settings))
     tracker = stage3_tracker(None, (w, h), settings.default_fov_deg)
