@@ -154,6 +154,13 @@ def test_viewer_draws_a_live_session(
                    return { ...v, canvas: [c.width, c.height], grey }; }""",
                 timeout=60_000,
             ).json_value()  # fmt: skip
+            # Video off: the 2D view draws the skeletons alone again (counted below).
+            page.uncheck("#video")
+            page.wait_for_function(
+                "() => { const v = window.xnectViewer.video();"
+                " return v.drawn === null && v.frame === null && v.result !== null; }",
+                timeout=60_000,
+            )  # fmt: skip
             drawn_2d = page.evaluate(
                 """() => { const c = document.getElementById('view2d');
                    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
