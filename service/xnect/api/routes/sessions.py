@@ -89,13 +89,12 @@ def delete_session(session: OwnedSessionDep, services: ServicesDep) -> Response:
 )  # fmt: skip
 def last_frame(
     session: OwnedSessionDep,
-    services: ServicesDep,
     width: Annotated[int, Query(ge=16, le=3840, description="widest JPEG, pixels")] = 480,
 ) -> Response:
     """The session's last processed frame as a JPEG of at most `width` px (needs its token;
     the viewer's video behind its 2D view). `X-Xnect-Frame`: that frame's `seq`, the `frame`
     of its result."""
-    if not services.settings.frame_preview:
+    if not session.keep_last_frame:  # the worker's XNECT_FRAME_PREVIEW
         raise HTTPException(
             status.HTTP_404_NOT_FOUND, "frame preview is off on this worker (XNECT_FRAME_PREVIEW)"
         )
