@@ -200,12 +200,18 @@ class Client:
             )
         return session
 
-    def subscribe(self, session_id: str, connect: Sequence[str] = (DEFAULT_ZENOH,)) -> Subscription:
-        """Results of a session from the zenoh bus (no token needed; read-only). `connect`:
-        the worker's zenoh endpoints (`xnect serve --zenoh-listen ...`)."""
+    def subscribe(
+        self,
+        session_id: str,
+        connect: Sequence[str] = (DEFAULT_ZENOH,),
+        token: str | None = None,
+    ) -> Subscription:
+        """Results of a session from the zenoh bus (read-only). `connect`: the worker's zenoh
+        endpoints (`xnect serve --zenoh-listen ...`); token: the session's, needed where the
+        worker seals its bus (API keys on)."""
         from xnect_client.bus import Subscription
 
-        return Subscription(session_id, connect)
+        return Subscription(session_id, connect, token=token)
 
     def watch(
         self, session_id: str, token: str, timeout: float | None = None

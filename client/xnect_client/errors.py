@@ -17,6 +17,11 @@ class SessionClosedError(XnectError):
     """The live session was closed (by `close()`, the server, or a failed reconnect)."""
 
 
+class SealedBusError(XnectError):
+    """A zenoh payload sealed with a session's token (a worker with API keys) arrived at a
+    subscription without that token, or with another one."""
+
+
 class StreamFrameError(XnectError):
     """The server refused or failed one frame of a live session (a ``StreamError`` on the
     stream): ``code`` (e.g. ``size_mismatch``, ``bad_image``), the server's ``message`` and

@@ -140,6 +140,7 @@ class ZenohKeys(_Wire):
     frames: str
     skeletons: str
     errors: str | None = None
+    sealed: bool = False
 
 
 class SessionPublic(_Wire):

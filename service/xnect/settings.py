@@ -80,6 +80,12 @@ class Settings(BaseSettings):
         description="zenoh user/password file (a 'user:password' line each): peers and clients "
         "must log in to the worker's zenoh with one of them (zenoh's usrpwd authentication)",
     )
+    zenoh_seal: str = Field(
+        "auto",
+        pattern="^(auto|on|off)$",
+        description="seal each session's zenoh payloads with its token (AES-GCM; frames must "
+        "come sealed too): auto = on with API keys",
+    )
     zenoh_user: str | None = Field(
         None, description="the worker's own zenoh user, to log in to routers that require one"
     )
@@ -161,3 +167,8 @@ class Settings(BaseSettings):
     @property
     def auth_required(self) -> bool:
         return bool(self.api_keys)
+
+    @property
+    def bus_sealed(self) -> bool:
+        """Whether the sessions' zenoh payloads are sealed with their tokens."""
+        return self.zenoh_seal == "on" or (self.zenoh_seal == "auto" and self.auth_required)

@@ -278,9 +278,16 @@ class SessionCreate(BaseModel):
 
 
 class ZenohKeys(BaseModel):
-    frames: str = Field(..., description="publish msgpack frames here (FrameIn with token)")
+    frames: str = Field(
+        ..., description="publish msgpack frames here (FrameIn with token, or sealed)"
+    )
     skeletons: str = Field(..., description="msgpack FrameResult of every processed frame")
     errors: str = Field(..., description="msgpack StreamError for frames that fail")
+    sealed: bool = Field(
+        False,
+        description="the worker seals this session's payloads with its token (xnect/bus/seal.py) "
+        "and accepts only sealed frames",
+    )
 
 
 class SessionPublic(BaseModel):
@@ -321,7 +328,8 @@ class FrameIn(BaseModel):
     """One frame on the WebSocket or zenoh (a msgpack map).
 
     Either an encoded `image` (JPEG/PNG bytes) or raw BGR bytes with `shape` [H, W, 3].
-    `token` is required on zenoh (the WebSocket checks it when connecting).
+    `token` is required on zenoh (the WebSocket checks it when connecting), except in a
+    sealed frame (``ZenohKeys.sealed``): opening it under the session key proves the token.
     """
 
     model_config = ConfigDict(extra="forbid")

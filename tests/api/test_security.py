@@ -111,7 +111,10 @@ def test_session_and_clip_limits(guarded: LiveServer) -> None:
             http.delete(
                 f"/v1/sessions/{m.json()['id']}", headers={"X-Session-Token": m.json()["token"]}
             )
-        assert http.post("/v1/sessions", json=body).status_code == 201
+        again = http.post("/v1/sessions", json=body)
+        assert again.status_code == 201
+        http.delete(f"/v1/sessions/{again.json()['id']}",
+                    headers={"X-Session-Token": again.json()["token"]})  # fmt: skip
 
         def chunks() -> Iterator[bytes]:  # no Content-Length: the limit applies while streaming
             for _ in range(30):
@@ -165,3 +168,68 @@ def test_probes_and_the_bus_name_no_session_without_a_key(
             assert s["id"] not in json.dumps(status)
         finally:
             http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})
+
+
+def test_with_api_keys_each_session_is_sealed_on_the_bus(
+    guarded: LiveServer, vtest_jpegs: list[bytes]
+) -> None:
+    """With API keys on, the worker seals each session's zenoh payloads with its token: a
+    peer subscribed to every session reads only sealed bytes (no pose, no token); the SDK with
+    the session's token reads its results, and without it, or with another session's, it is
+    told why; the worker takes only frames sealed with the session's own key, and tells a
+    plain or foreign frame on the session's (sealed) errors key."""
+    import zenoh
+    from xnect.bus.zenoh_bus import make_config
+    from xnect_client.bus import Subscription, frames_key, seal, session_key, unseal
+    from xnect_client.errors import SealedBusError
+
+    auth = {"Authorization": f"Bearer {KEY}"}
+    with httpx.Client(base_url=guarded.url, timeout=60, headers=auth) as http:
+        a, b = (http.post("/v1/sessions", json={"camera": {"width": 768, "height": 576}}).json()
+                for _ in range(2))  # fmt: skip
+        try:
+            assert a["zenoh"]["sealed"] is True
+            key_a, key_b = session_key(a["token"], a["id"]), session_key(b["token"], b["id"])
+            raw: list[bytes] = []
+            with zenoh.open(make_config(connect=[guarded.zenoh])) as peer, \
+                    Subscription(a["id"], [guarded.zenoh], token=a["token"]) as mine, \
+                    Subscription(a["id"], [guarded.zenoh], token=b["token"]) as foreign, \
+                    Subscription(a["id"], [guarded.zenoh]) as tokenless:  # fmt: skip
+                errors: list[bytes] = []
+                peer.declare_subscriber("xnect/v1/sessions/**",
+                                        lambda s: raw.append(s.payload.to_bytes()))  # fmt: skip
+                peer.declare_subscriber(a["zenoh"]["errors"],
+                                        lambda s: errors.append(s.payload.to_bytes()))  # fmt: skip
+                time.sleep(0.8)
+                r = http.post(
+                    f"/v1/sessions/{a['id']}/frames", content=vtest_jpegs[0],
+                    headers={"Content-Type": "image/jpeg", "X-Session-Token": a["token"]},
+                    params={"seq": 0, "timestamp_us": 1000},
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+                assert mine.next_result(timeout=60).frame == 0
+                for sub in (foreign, tokenless):
+                    with pytest.raises(SealedBusError, match="token"):
+                        sub.next_result(timeout=30)
+
+                def frame(seq: int) -> bytes:
+                    return msgpack.packb({"seq": seq, "timestamp_us": 1000 + seq * 100_000,
+                                          "image": vtest_jpegs[seq]})  # fmt: skip
+
+                plain = msgpack.packb({"seq": 1, "timestamp_us": 200_000,
+                                       "image": vtest_jpegs[1], "token": a["token"]})  # fmt: skip
+                peer.put(a["zenoh"]["frames"], plain)
+                peer.put(a["zenoh"]["frames"], seal(key_b, frames_key(a["id"]), frame(2)))
+                deadline = time.monotonic() + 30
+                while len(errors) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                told = [msgpack.unpackb(unseal(key_a, a["zenoh"]["errors"], e)) for e in errors]
+                assert [e["code"] for e in told] == ["unsealed_frame", "bad_token"]
+                peer.put(a["zenoh"]["frames"], seal(key_a, frames_key(a["id"]), frame(3)))
+                assert mine.next_result(timeout=60).frame == 3
+            assert raw and all(m[:3] == b"xs1" for m in raw if m != plain)
+            assert not any(a["token"].encode() in m for m in raw if m != plain)
+            assert not any(b"people" in m for m in raw)
+        finally:
+            for s in (a, b):
+                http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})

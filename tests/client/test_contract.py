@@ -53,3 +53,31 @@ def test_a_server_result_reads_back_identically_in_the_client() -> None:
     text = result.model_dump_json(exclude_none=True)
     back = client.FrameResult.model_validate_json(text)
     assert back.model_dump(exclude_none=True) == result.model_dump(exclude_none=True)
+
+
+def test_sealed_bus_payloads_open_on_the_other_side_and_nowhere_else() -> None:
+    """The server's and the client's sealing (written apart) are one format: each opens the
+    other's payloads; another token, another key expression or one changed byte does not."""
+    import xnect.bus.seal as theirs
+    import xnect_client.bus as ours
+    from xnect_client.errors import SealedBusError
+
+    token, sid = "t0k3n-of-session-a", "0123456789abcdef"
+    key_expr = ours.frames_key(sid)
+    assert ours.session_key(token, sid) == theirs.session_key(token, sid)
+    assert ours.session_key(token, sid) != theirs.session_key(token, "another-session")
+    key = theirs.session_key(token, sid)
+    payload = b"\x84msgpack-ish payload"
+    by_server = theirs.seal(key, key_expr, payload)
+    by_client = ours.seal(key, key_expr, payload)
+    assert by_server != by_client and by_server[:3] == b"xs1" and payload not in by_server
+    assert ours.unseal(key, key_expr, by_server) == payload
+    assert theirs.unseal(key, key_expr, by_client) == payload
+    other = theirs.session_key("another-token", sid)
+    damaged = by_server[:-1] + bytes([by_server[-1] ^ 1])
+    for k, expr, data in ((other, key_expr, by_server), (key, ours.skeletons_key(sid), by_server),
+                          (key, key_expr, damaged), (key, key_expr, payload)):  # fmt: skip
+        with pytest.raises(theirs.SealError):
+            theirs.unseal(k, expr, data)
+        with pytest.raises(SealedBusError):
+            ours.unseal(k, expr, data)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xnect.bus import keys
+from xnect.bus.seal import SealError, is_sealed, session_key, unseal
 from xnect.bus.zenoh_bus import WorkerBus
 from xnect.pipeline.schedule import ScheduleOptions
 from xnect.pipeline.types import PoseEstimator
@@ -120,7 +121,8 @@ class Services:
         session = self.registry.create(camera, body.ground_plane, body.options, tracker, stream)
         if self.bus is not None:
             bus = self.bus
-            bus.open_session(session.id)
+            key = session_key(session.token, session.id) if self.settings.bus_sealed else None
+            bus.open_session(session.id, key)
 
             def publish(out: Outgoing) -> None:
                 bus.publish(session.id, out.msgpack, error=out.model.type == "error")
@@ -163,6 +165,7 @@ class Services:
                 frames=keys.frames_key(session.id),
                 skeletons=keys.skeletons_key(session.id),
                 errors=keys.errors_key(session.id),
+                sealed=self.bus is not None and self.bus.seal_key(session.id) is not None,
             ),
         )
 
@@ -214,9 +217,12 @@ class Services:
                 session = self.registry.get(session_id)
             except SessionNotFoundError as exc:
                 raise FrameError("unknown_session", exc.message, status=404) from exc
+            sealed = self.bus is not None and self.bus.seal_key(session_id) is not None
+            if sealed:
+                payload = self._unseal_frame(session_id, payload)
             frame = parse_frame_message(payload, self.limits)
             seq = frame.seq
-            if not session.check_token(frame.token):
+            if not sealed and not session.check_token(frame.token):
                 raise FrameError(
                     "bad_token",
                     f"frame {seq}: missing or wrong token for session {session_id}",
@@ -229,6 +235,24 @@ class Services:
             err = StreamError(session_id=session_id, frame=seq, code=exc.code, message=exc.message)
             if self.bus is not None:
                 self.bus.publish(session_id, Outgoing(err).msgpack, error=True)
+
+    def _unseal_frame(self, session_id: str, payload: bytes) -> bytes:
+        """A sealed session's frame payload → its msgpack; opening it proves the token."""
+        assert self.bus is not None
+        key = self.bus.seal_key(session_id)
+        assert key is not None
+        if not is_sealed(payload):
+            raise FrameError(
+                "unsealed_frame",
+                f"session {session_id}'s bus is sealed (API keys on): seal each frame with the "
+                "session key (xnect/bus/seal.py; xnect_client.bus.seal); a plain frame would "
+                "show its token to everyone on the bus",
+                403,
+            )
+        try:
+            return unseal(key, keys.frames_key(session_id), payload)
+        except SealError as exc:
+            raise FrameError("bad_token", f"frame for session {session_id}: {exc}", 403) from exc
 
     # --- status ---------------------------------------------------------------------------
 

@@ -16,6 +16,7 @@ from typing import Any
 import zenoh
 
 from xnect.bus import keys
+from xnect.bus.seal import seal
 
 log = logging.getLogger("xnect.bus")
 
@@ -59,7 +60,8 @@ class WorkerBus:
     """Declares the worker's zenoh entities on an open session.
 
     on_frame(session_id, payload) is called on zenoh's thread for every sample on
-    `xnect/v1/sessions/*/frames`; status() gives the JSON answered on the worker key.
+    `xnect/v1/sessions/*/frames`; status() gives the JSON answered on the worker key. A
+    session opened with a key has its skeletons and errors sealed (``seal.py``).
     """
 
     def __init__(
@@ -70,6 +72,7 @@ class WorkerBus:
         self._on_frame = on_frame
         self._status = status
         self._publishers: dict[str, tuple[Any, Any]] = {}
+        self._keys: dict[str, bytes] = {}
         # zenoh entities may not be used from two threads at once (inference thread publishes,
         # the event loop opens/closes sessions, zenoh's thread publishes errors).
         self._lock = threading.Lock()
@@ -95,18 +98,29 @@ class WorkerBus:
         except Exception:
             log.exception("status query failed")
 
-    def open_session(self, session_id: str) -> None:
-        """Declare the publishers of a new live session."""
+    def open_session(self, session_id: str, seal_key: bytes | None = None) -> None:
+        """Declare the publishers of a new live session; with seal_key its payloads are
+        sealed under it."""
         with self._lock:
             pub = self.session.declare_publisher(keys.skeletons_key(session_id))
             err = self.session.declare_publisher(keys.errors_key(session_id))
             self._publishers[session_id] = (pub, err)
+            if seal_key is not None:
+                self._keys[session_id] = seal_key
+
+    def seal_key(self, session_id: str) -> bytes | None:
+        """The key a session's payloads are sealed with (None: not sealed, or no such
+        session)."""
+        return self._keys.get(session_id)
 
     def publish(self, session_id: str, payload: bytes, error: bool = False) -> None:
+        key = keys.errors_key(session_id) if error else keys.skeletons_key(session_id)
         with self._lock:
+            secret = self._keys.get(session_id)
+            if secret is not None:
+                payload = seal(secret, key, payload)
             pubs = self._publishers.get(session_id)
             if pubs is None:
-                key = keys.errors_key(session_id) if error else keys.skeletons_key(session_id)
                 self.session.put(key, payload)
                 return
             pubs[1 if error else 0].put(payload)
@@ -114,6 +128,7 @@ class WorkerBus:
     def close_session(self, session_id: str) -> None:
         with self._lock:
             pubs = self._publishers.pop(session_id, None)
+            self._keys.pop(session_id, None)
             for p in pubs or ():
                 try:
                     p.undeclare()
