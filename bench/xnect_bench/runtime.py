@@ -15,6 +15,8 @@
 - ``stage3``: Stage III alone (`xnect_bench.stage3`).
 - ``floor``: the floor and the world frame: synthetic truth and a real video
   (`xnect_bench.floor`).
+- ``schedule``: what a tracked stream's proposal schedule misses on a real video against
+  every pass on every frame (`xnect_bench.schedule`).
 - ``all``: people + mediapipe + sessions, with the key ratios and peak memory.
 """
 
@@ -930,6 +932,25 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     return floor_main(args)
 
 
+def bench_schedule(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
+    """What the proposal schedule misses on a real video (``--video``, default vtest.avi)
+    against every pass on every frame (`xnect_bench.schedule`)."""
+    from xnect.pipeline.schedule import ScheduleOptions
+
+    from xnect_bench.schedule import run
+
+    path = Path(getattr(args, "video", None) or OPENCV_SAMPLES / "vtest.avi")
+    if not path.is_file():
+        raise SystemExit(f"xnect bench schedule: {path} not found (Debian's opencv-doc)")
+    if estimator is None:
+        from xnect.pipeline.loading import load_default_estimator
+
+        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    frames = video_frames(path, frames_of(args, 10**6))
+    options = ScheduleOptions.from_settings(runtime_settings())
+    return {"benchmark": "schedule", "video": path.name, **run(estimator, frames, options)}
+
+
 def _native(name: str) -> Any:
     def run(args: argparse.Namespace) -> dict[str, Any]:
         from xnect_bench import native
@@ -950,6 +971,7 @@ BENCHES = {
     "sessions": bench_sessions,
     "stage3": bench_stage3,
     "floor": bench_floor,
+    "schedule": bench_schedule,
     "all": bench_all,
 }
 

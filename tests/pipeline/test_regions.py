@@ -7,8 +7,9 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 from xnect.pipeline.blazepose import Rois
-from xnect.pipeline.perframe import EstimatorOptions, distinct_people, merge_regions
+from xnect.pipeline.perframe import EstimatorOptions, distinct_people, merge_regions, present
 from xnect.pipeline.schedule import PersonStream
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_OFFSETS
 
@@ -64,6 +65,19 @@ def test_distinct_people_drops_a_second_region_on_the_same_body_only() -> None:
     keep = distinct_people(joints, conf, np.array([0.6, 0.9, 0.5, np.nan]), same_pose=0.5)
     assert keep.tolist() == [False, True, True, True]
     assert distinct_people(joints[:1], conf[:1], np.array([0.5]), 0.5).tolist() == [True]
+
+
+def test_a_followed_person_stays_through_a_dip_of_its_presence_flag() -> None:
+    """Hysteresis: a new region needs BlazePose's flag ≥ min_pose_flag, a person followed
+    from the previous frame stays while it is ≥ min_follow_flag."""
+    opt = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.3)
+    flags = np.array([0.9, 0.4, 0.2, 0.9, 0.4, 0.2])
+    followed = np.array([True, True, True, False, False, False])
+    assert present(flags, followed, opt).tolist() == [True, True, False, True, False, False]
+    same = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.5)
+    assert present(flags, followed, same).tolist() == [True, False, False, True, False, False]
+    with pytest.raises(ValueError, match="min_follow_flag"):
+        EstimatorOptions(min_pose_flag=0.4, min_follow_flag=0.6)
 
 
 def test_regions_keep_people_found_across_a_real_video(estimator: Any, vtest_avi: Path) -> None:

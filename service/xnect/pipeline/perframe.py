@@ -53,13 +53,14 @@ LANDMARK_VARIANTS = ("lite", "full", "heavy")
 @dataclass(frozen=True)
 class EstimatorOptions:
     """landmarks: BlazePose variant; proposals: the proposal stage's tiling and thresholds;
-    min_pose_flag: BlazePose 'person present' threshold; max_people: most people per frame
-    (a bound on the work, not on what the proposals can find); same_person: a proposal whose
-    centre lies closer than this fraction of a followed region's size is that person (a
-    proposal of the followed person itself lies within 0.075 of the side on the MediaPipe
-    benchmark's panned person, the person walking beside someone on vtest.avi 0.27–0.30
-    away: 0.35 dropped the second of every such pair, 0.2 finds them: 4.73 → 5.07 people
-    per frame);
+    min_pose_flag: BlazePose 'person present' threshold for a new person, min_follow_flag
+    for a person followed from the previous frame (``present``); max_people: most people
+    per frame (a bound on the work, not on what the proposals can find); same_person: a
+    proposal whose centre lies closer than this fraction of a followed region's size is that
+    person (a proposal of the followed person itself lies within 0.075 of the side on the
+    MediaPipe benchmark's panned person, the person walking beside someone on vtest.avi
+    0.27–0.30 away: 0.35 dropped the second of every such pair, 0.2 finds them: 4.73 → 5.07
+    people per frame);
     same_pose: two people whose landmarks agree above this keypoint similarity are one
     (``distinct_people``); threads: ONNX Runtime intra-op threads (0 = runtime default);
     providers: ONNX Runtime execution providers in order of
@@ -70,6 +71,7 @@ class EstimatorOptions:
     landmarks: str = "full"
     proposals: ProposalOptions = field(default_factory=ProposalOptions)
     min_pose_flag: float = 0.5
+    min_follow_flag: float = 0.3
     max_people: int = 64
     same_person: float = 0.2
     same_pose: float = 0.5
@@ -82,6 +84,11 @@ class EstimatorOptions:
         if self.landmarks not in LANDMARK_VARIANTS:
             raise ValueError(
                 f"landmarks: expected one of {LANDMARK_VARIANTS}, got {self.landmarks!r}"
+            )
+        if not 0.0 <= self.min_follow_flag <= self.min_pose_flag <= 1.0:
+            raise ValueError(
+                "min_follow_flag, min_pose_flag: expected 0 ≤ follow ≤ pose ≤ 1, got "
+                f"{self.min_follow_flag}, {self.min_pose_flag}"
             )
         if self.landmark_lanes < 0:
             raise ValueError(f"landmark_lanes: expected ≥ 0, got {self.landmark_lanes}")
@@ -198,13 +205,13 @@ class DefaultEstimator:
         regions = np.concatenate([nxt.center, nxt.size[:, None], nxt.rotation[:, None]], axis=1)
         results: list[FramePoses] = []
         start = 0
-        for f, r, sc, n in zip(frames, rois, scores, counts, strict=True):
+        for f, r, sc, n, k in zip(frames, rois, scores, counts, known, strict=True):
             sl = slice(start, start + n)
             start += n
             flag = batch.pose_flag[sl]
             # a prior region without a detection scores by BlazePose's own presence flag
             score = np.where(np.isnan(sc), flag, sc)
-            keep = flag >= self.options.min_pose_flag
+            keep = present(flag, np.arange(n) < len(k), self.options)
             keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
                                          self.options.same_pose)  # fmt: skip
             half = r.size[:, None] / 2.0
@@ -293,6 +300,18 @@ def merge_regions(
 
 def _stack(r: Rois) -> np.ndarray:
     return np.concatenate([r.center, r.size[:, None], r.rotation[:, None]], axis=1)
+
+
+def present(flags: np.ndarray, followed: np.ndarray, options: EstimatorOptions) -> np.ndarray:
+    """(P,) bool: which landmarked regions hold a person, by BlazePose's presence flags (P,)
+    with hysteresis: a person followed into the frame (followed (P,) bool: its region came
+    from the previous frame) stays while its flag is at least ``min_follow_flag``, a new one
+    needs ``min_pose_flag``. Small people's flags dip below 0.5 for a frame or two while they
+    walk; each dip lost them until the sweep came back (vtest.avi: 85.1 → 87.8 % of the
+    people that every pass on every frame finds, ids 42 → 37)."""
+    return np.asarray(
+        flags >= np.where(followed, options.min_follow_flag, options.min_pose_flag), bool
+    )
 
 
 def distinct_people(
