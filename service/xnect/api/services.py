@@ -217,12 +217,12 @@ class Services:
                 session = self.registry.get(session_id)
             except SessionNotFoundError as exc:
                 raise FrameError("unknown_session", exc.message, status=404) from exc
-            sealed = self.bus is not None and self.bus.seal_key(session_id) is not None
-            if sealed:
-                payload = self._unseal_frame(session_id, payload)
+            key = None if self.bus is None else self.bus.seal_key(session_id)
+            if key is not None:
+                payload = _unseal_frame(session_id, key, payload)
             frame = parse_frame_message(payload, self.limits)
             seq = frame.seq
-            if not sealed and not session.check_token(frame.token):
+            if key is None and not session.check_token(frame.token):
                 raise FrameError(
                     "bad_token",
                     f"frame {seq}: missing or wrong token for session {session_id}",
@@ -235,24 +235,6 @@ class Services:
             err = StreamError(session_id=session_id, frame=seq, code=exc.code, message=exc.message)
             if self.bus is not None:
                 self.bus.publish(session_id, Outgoing(err).msgpack, error=True)
-
-    def _unseal_frame(self, session_id: str, payload: bytes) -> bytes:
-        """A sealed session's frame payload → its msgpack; opening it proves the token."""
-        assert self.bus is not None
-        key = self.bus.seal_key(session_id)
-        assert key is not None
-        if not is_sealed(payload):
-            raise FrameError(
-                "unsealed_frame",
-                f"session {session_id}'s bus is sealed (API keys on): seal each frame with the "
-                "session key (xnect/bus/seal.py; xnect_client.bus.seal); a plain frame would "
-                "show its token to everyone on the bus",
-                403,
-            )
-        try:
-            return unseal(key, keys.frames_key(session_id), payload)
-        except SealError as exc:
-            raise FrameError("bad_token", f"frame for session {session_id}: {exc}", 403) from exc
 
     # --- status ---------------------------------------------------------------------------
 
@@ -295,3 +277,19 @@ class Services:
 
 
 __all__ = ["Services", "default_estimator_loader", "now_us"]
+
+
+def _unseal_frame(session_id: str, key: bytes, payload: bytes) -> bytes:
+    """A sealed session's frame payload → its msgpack; opening it proves the token."""
+    if not is_sealed(payload):
+        raise FrameError(
+            "unsealed_frame",
+            f"session {session_id}'s bus is sealed (API keys on): seal each frame with the "
+            "session key (xnect/bus/seal.py; xnect_client.bus.seal); a plain frame would show "
+            "its token to everyone on the bus",
+            403,
+        )
+    try:
+        return unseal(key, keys.frames_key(session_id), payload)
+    except SealError as exc:
+        raise FrameError("bad_token", f"frame for session {session_id}: {exc}", 403) from exc

@@ -115,10 +115,10 @@ class WorkerBus:
 
     def publish(self, session_id: str, payload: bytes, error: bool = False) -> None:
         key = keys.errors_key(session_id) if error else keys.skeletons_key(session_id)
+        secret = self._keys.get(session_id)
+        if secret is not None:
+            payload = seal(secret, key, payload)
         with self._lock:
-            secret = self._keys.get(session_id)
-            if secret is not None:
-                payload = seal(secret, key, payload)
             pubs = self._publishers.get(session_id)
             if pubs is None:
                 self.session.put(key, payload)
