@@ -233,3 +233,37 @@ def test_with_api_keys_each_session_is_sealed_on_the_bus(
         finally:
             for s in (a, b):
                 http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})
+
+
+def test_the_cli_on_a_sealed_bus_without_the_token_says_to_pass_it(
+    guarded: LiveServer, vtest_jpegs: list[bytes]
+) -> None:
+    """`xnect-client subscribe SESSION` reads zenoh; on a worker with API keys the session's
+    results come sealed, and without --token the command stops with exit 2 and says so."""
+    auth = {"Authorization": f"Bearer {KEY}"}
+    env = dict(os.environ, PYTHONPATH=str(REPO / "client"))
+    with httpx.Client(base_url=guarded.url, timeout=60, headers=auth) as http:
+        s = http.post("/v1/sessions", json={"camera": {"width": 768, "height": 576}}).json()
+        cli = subprocess.Popen(
+            [sys.executable, "-m", "xnect_client.cli", "subscribe", s["id"],
+             "--zenoh", guarded.zenoh, "--url", guarded.url],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            time.sleep(3.0)  # connected and subscribed
+            for i in range(3):
+                r = http.post(
+                    f"/v1/sessions/{s['id']}/frames", content=vtest_jpegs[i],
+                    headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},
+                    params={"seq": i, "timestamp_us": 1000 + i * 100_000},
+                )  # fmt: skip
+                assert r.status_code == 200, r.text
+                if cli.poll() is not None:
+                    break
+            out, err = cli.communicate(timeout=60)
+            assert cli.returncode == 2, (out, err)
+            assert "seals" in err and "--token" in err and out == ""
+        finally:
+            if cli.poll() is None:
+                cli.kill()
+            http.delete(f"/v1/sessions/{s['id']}", headers={"X-Session-Token": s["token"]})
