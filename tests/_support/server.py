@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import httpx
@@ -98,6 +99,16 @@ class LiveServer:
     def restart(self) -> LiveServer:
         self.stop()
         return self.start()
+
+
+def post_frame(http: httpx.Client, session: dict[str, Any], jpeg: bytes, seq: int) -> None:
+    """POST one JPEG frame to a live session (timestamps 0.1 s apart by seq); asserts 200."""
+    r = http.post(
+        f"/v1/sessions/{session['id']}/frames", content=jpeg,
+        headers={"Content-Type": "image/jpeg", "X-Session-Token": session["token"]},
+        params={"seq": seq, "timestamp_us": 1000 + seq * 100_000},
+    )  # fmt: skip
+    assert r.status_code == 200, r.text
 
 
 def video_frames(path: Path, count: int, start: int = 0) -> list[np.ndarray]:

@@ -13,7 +13,7 @@ import httpx
 import msgpack
 import pytest
 from _support.net import free_port
-from _support.server import REPO, LiveServer
+from _support.server import REPO, LiveServer, post_frame
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -201,12 +201,7 @@ def test_with_api_keys_each_session_is_sealed_on_the_bus(
                 peer.declare_subscriber(a["zenoh"]["errors"],
                                         lambda s: errors.append(s.payload.to_bytes()))  # fmt: skip
                 time.sleep(0.8)
-                r = http.post(
-                    f"/v1/sessions/{a['id']}/frames", content=vtest_jpegs[0],
-                    headers={"Content-Type": "image/jpeg", "X-Session-Token": a["token"]},
-                    params={"seq": 0, "timestamp_us": 1000},
-                )  # fmt: skip
-                assert r.status_code == 200, r.text
+                post_frame(http, a, vtest_jpegs[0], 0)
                 assert mine.next_result(timeout=60).frame == 0
                 for sub in (foreign, tokenless):
                     with pytest.raises(SealedBusError, match="token"):
@@ -252,12 +247,7 @@ def test_the_cli_on_a_sealed_bus_without_the_token_says_to_pass_it(
         try:
             time.sleep(3.0)  # connected and subscribed
             for i in range(3):
-                r = http.post(
-                    f"/v1/sessions/{s['id']}/frames", content=vtest_jpegs[i],
-                    headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},
-                    params={"seq": i, "timestamp_us": 1000 + i * 100_000},
-                )  # fmt: skip
-                assert r.status_code == 200, r.text
+                post_frame(http, s, vtest_jpegs[i], i)
                 if cli.poll() is not None:
                     break
             out, err = cli.communicate(timeout=60)

@@ -12,7 +12,7 @@ import msgpack
 import pytest
 import zenoh
 from _server import create_session
-from _support.server import LiveServer
+from _support.server import LiveServer, post_frame
 from xnect.bus.zenoh_bus import make_config
 
 
@@ -124,12 +124,7 @@ def test_with_a_users_file_only_logged_in_clients_read_the_bus(
             _, allowed = collect(viewer, "xnect/v1/sessions/**")
             time.sleep(0.8)
             for i in range(3):
-                r = http.post(
-                    f"/v1/sessions/{s['id']}/frames", content=vtest_jpegs[i],
-                    headers={"Content-Type": "image/jpeg", "X-Session-Token": s["token"]},
-                    params={"seq": i, "timestamp_us": 1000 + i * 100_000},
-                )  # fmt: skip
-                assert r.status_code == 200, r.text
+                post_frame(http, s, vtest_jpegs[i], i)
             wait_len(allowed, 3)
             time.sleep(0.5)
             assert stranger == []
