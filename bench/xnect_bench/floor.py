@@ -247,9 +247,7 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     }
     frames: dict[str, list[list[TrackedPerson]]] = {k: [] for k in trackers}
     for frame in iter_frames(path):
-        prior, plan = stream.next()
-        (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
-        stream.update(poses)
+        poses = stream.estimate(estimator, frame.image)
         for name, tracker in trackers.items():  # the same poses into both
             frames[name].append(tracker.update(frame.image, poses, frame.timestamp_us))
     fps = info.fps or 25.0

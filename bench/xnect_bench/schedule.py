@@ -26,14 +26,9 @@ def tracked_poses(
     """Stage I/II of consecutive frames as a tracked stream → poses of every frame and the
     mean ms per frame."""
     stream = PersonStream(options)
-    out: list[FramePoses] = []
     t0 = time.perf_counter()
-    for f in frames:
-        prior, plan = stream.next()
-        (poses,) = estimator.estimate([f], priors=[prior], plans=[plan])
-        stream.update(poses)
-        out.append(poses)
-    return out, (time.perf_counter() - t0) * 1e3 / max(len(frames), 1)
+    poses = [stream.estimate(estimator, f) for f in frames]
+    return poses, (time.perf_counter() - t0) * 1e3 / max(len(frames), 1)
 
 
 def _coco(poses: FramePoses) -> tuple[np.ndarray, np.ndarray]:

@@ -79,10 +79,7 @@ def frame_results(
     (as the worker's loop does)."""
 
     def stage12(frame: Frame) -> FramePoses:
-        prior, plan = stream.next()
-        (poses,) = estimator.estimate([frame.image], priors=[prior], plans=[plan])
-        stream.update(poses)
-        return poses
+        return stream.estimate(estimator, frame.image)
 
     def track(frame: Frame, poses: FramePoses) -> tuple[FrameResult, list[object]]:
         people, tracked = tracker.update(frame.image, poses, frame.timestamp_us)

@@ -13,6 +13,7 @@ import numpy as np
 from xnect.pipeline.types import FramePoses
 
 if TYPE_CHECKING:
+    from xnect.pipeline.types import PoseEstimator, StageTimings
     from xnect.settings import Settings
 
 
@@ -109,9 +110,11 @@ class PersonStream:
     """Per-stream Stage I/II state: where the stream's people are (their regions for the next
     frame) and when the proposal stage runs, by the rule of ``ScheduleOptions``.
 
-    Use: ``priors, plan = stream.next()`` → ``estimate([frame], priors=[priors],
-    plans=[plan])`` → ``stream.update(poses)``. ``follow=False`` (per-frame use: photos,
-    ``--no-track``) runs every proposal pass on every frame and forgets the regions.
+    Use: ``stream.estimate(estimator, frame)`` for one frame at a time, or, to batch the
+    frames of several streams, ``priors, plan = stream.next()`` → ``estimate([frame],
+    priors=[priors], plans=[plan])`` → ``stream.update(poses)``. ``follow=False`` (per-frame
+    use: photos, ``--no-track``) runs every proposal pass on every frame and forgets the
+    regions.
     """
 
     def __init__(self, options: ScheduleOptions = ScheduleOptions(), follow: bool = True) -> None:
@@ -148,6 +151,16 @@ class PersonStream:
                     self.backoff *= 2  # nobody new: sweep half as often
                 self._found_in_sweep = False
         return self.regions, plan
+
+    def estimate(
+        self, estimator: PoseEstimator, frame: np.ndarray, timings: StageTimings | None = None
+    ) -> FramePoses:
+        """Stage I/II of the stream's next frame (H, W, 3) BGR: its priors and plan, then
+        ``update``."""
+        prior, plan = self.next()
+        (poses,) = estimator.estimate([frame], timings, [prior], [plan])
+        self.update(poses)
+        return poses
 
     @property
     def sweep_period(self) -> int:

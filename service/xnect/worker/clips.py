@@ -410,12 +410,7 @@ class ClipRunner:
         timings = StageTimings()
         # consecutive frames of one clip: each frame looks first where the previous frame's
         # people were (so they are run one after another, not as one batch)
-        poses = []
-        for _, image in frames:
-            prior, plan = run.stream.next()
-            (p,) = estimator.estimate([image], timings, [prior], [plan])
-            run.stream.update(p)
-            poses.append(p)
+        poses = [run.stream.estimate(estimator, image, timings) for _, image in frames]
         if self.metrics is not None:
             self.metrics.batch_frames.labels("clip").observe(len(frames))
             self.metrics.clip_frames.inc(len(frames))
