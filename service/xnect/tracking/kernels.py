@@ -14,8 +14,10 @@ import math
 import numba as nb
 import numpy as np
 
+_FAST = {"reassoc", "contract", "nsz"}
 
-@nb.njit(cache=True, nogil=True)
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
 def _fk_one(
     angles: np.ndarray,
     offsets: np.ndarray,
@@ -79,7 +81,7 @@ def forward_kinematics(
     return local, world, rel, axes
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
 def _data_one(
     theta: np.ndarray,
     angles: np.ndarray,
@@ -109,7 +111,7 @@ def _data_one(
     axes = np.empty((nj, 3, 3))
     r = np.empty(5)
     dofs = np.empty(m, np.int64)
-    vals = np.zeros((m, 5))
+    vals = np.zeros((5, m))
     _fk_one(angles, offsets, parents, local, world, rel, axes)
     e3d = 0.0
     e2d = 0.0
@@ -132,9 +134,9 @@ def _data_one(
         for a in range(3):
             dofs[a] = a
             for c in range(5):
-                vals[a, c] = 0.0
-        vals[0, 3], vals[2, 3] = fu, -fu * xz
-        vals[1, 4], vals[2, 4] = fv, -fv * yz
+                vals[c, a] = 0.0
+        vals[3, 0], vals[3, 2] = fu, -fu * xz
+        vals[4, 1], vals[4, 2] = fv, -fv * yz
         for u in range(joint_dofs.shape[1]):
             d = joint_dofs[j, u]
             if d < 0:
@@ -144,24 +146,26 @@ def _data_one(
             d0, d1, d2 = rel[j, 0] - rel[k, 0], rel[j, 1] - rel[k, 1], rel[j, 2] - rel[k, 2]
             j0, j1, j2 = w1 * d2 - w2 * d1, w2 * d0 - w0 * d2, w0 * d1 - w1 * d0
             dofs[n] = d
-            vals[n, 0] = j0 * s3[j]
-            vals[n, 1] = j1 * s3[j]
-            vals[n, 2] = j2 * s3[j]
-            vals[n, 3] = fu * h * (j0 - xz * j2)
-            vals[n, 4] = fv * h * (j1 - yz * j2)
+            vals[0, n] = j0 * s3[j]
+            vals[1, n] = j1 * s3[j]
+            vals[2, n] = j2 * s3[j]
+            vals[3, n] = fu * h * (j0 - xz * j2)
+            vals[4, n] = fv * h * (j1 - yz * j2)
             n += 1
+        # JᵀJ's upper triangle (the DOFs of a joint are listed in increasing order);
+        # mirrored below, once.
         for u in range(n):
             du = dofs[u]
-            gi[du] += vals[u, 0] * r[0] + vals[u, 1] * r[1] + vals[u, 2] * r[2] \
-                + vals[u, 3] * r[3] + vals[u, 4] * r[4]  # fmt: skip
+            v0, v1, v2, v3, v4 = vals[0, u], vals[1, u], vals[2, u], vals[3, u], vals[4, u]
+            gi[du] += v0 * r[0] + v1 * r[1] + v2 * r[2] + v3 * r[3] + v4 * r[4]
             for v in range(u, n):
-                dv = dofs[v]
-                x = vals[u, 0] * vals[v, 0] + vals[u, 1] * vals[v, 1] \
-                    + vals[u, 2] * vals[v, 2] + vals[u, 3] * vals[v, 3] \
-                    + vals[u, 4] * vals[v, 4]  # fmt: skip
-                hi[du, dv] += x
-                if dv != du:
-                    hi[dv, du] += x
+                hi[du, dofs[v]] += v0 * vals[0, v] + v1 * vals[1, v] + v2 * vals[2, v] \
+                    + v3 * vals[3, v] + v4 * vals[4, v]  # fmt: skip
+    if normal:
+        nd = hi.shape[0]
+        for a in range(nd):
+            for b in range(a + 1, nd):
+                hi[b, a] = hi[a, b]
     return e3d, e2d
 
 
@@ -414,7 +418,7 @@ def damped_steps(
     return out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
 def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> None:
     """Solve a x = b in place for a symmetric positive definite a (K, K): a becomes its
     Cholesky factor L (lower), b becomes x."""
