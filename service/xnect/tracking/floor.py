@@ -35,6 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from xnect.skeleton import JOINT_NAMES
+from xnect.tracking import kernels
 from xnect.tracking.camera import GroundPlane
 
 FOOT_JOINTS = np.array(
@@ -238,12 +239,9 @@ class FloorEstimator:
             return
         m = self.options.max_points
         feet, heights, people = feet[-m:], heights[-m:], people[-m:]
-        k = self._count + np.arange(len(feet))
-        at = k % m  # a ring: the oldest feet go first
-        old = self._points[at[k >= m]]
-        self._sum += feet.sum(axis=0) - old.sum(axis=0)
-        self._outer += feet.T @ feet - old.T @ old
-        self._points[at], self._offsets[at], self._people[at] = feet, heights, people
+        kernels.ring_add(self._points, self._offsets, self._people, self._sum, self._outer,
+                         self._count, np.asarray(feet, np.float64),
+                         np.asarray(heights, np.float64), np.asarray(people, np.int64))  # fmt: skip
         self._count += len(feet)
         self._since_fit += 1
         self._new += len(feet)
@@ -265,7 +263,5 @@ def planted_feet(positions: np.ndarray, plane: GroundPlane) -> tuple[np.ndarray,
     """positions (P, J, 3) camera frame → per person the foot joint lowest above its planted
     height over ``plane``: its index into FOOT_JOINTS (P,) and its height above the plane
     minus its planted height (P,) metres."""
-    feet = positions[:, FOOT_JOINTS]
-    above = plane.height_above(feet) - FOOT_HEIGHTS
-    k = np.argmin(above, axis=1)
-    return k, above[np.arange(len(k)), k]
+    return kernels.planted_feet(np.asarray(positions, np.float64), FOOT_JOINTS, FOOT_HEIGHTS,
+                                plane.up, plane.camera_height)  # fmt: skip

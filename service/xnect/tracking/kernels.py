@@ -731,3 +731,174 @@ def pose_distances(
             d2[a, b] = s2 / c / max(scale[b], 1.0) if c > 0 else big
             d3[a, b] = s3 / nj
     return d2, d3
+
+
+# --------------------------------------------------------------------------- placement
+
+
+@nb.njit(cache=True, nogil=True)
+def planted_feet(
+    positions: np.ndarray, foot_joints: np.ndarray, foot_heights: np.ndarray, up: np.ndarray,
+    height: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """``floor.planted_feet``: positions (P, J, 3) camera frame, the foot joints (F,) and
+    their planted heights (F,), the floor's up (3,) and camera height → per person the foot
+    lowest above its planted height (P,) int, and that height (P,) metres."""
+    p = positions.shape[0]
+    k = np.zeros(p, np.int64)
+    best = np.empty(p)
+    for i in range(p):
+        best[i] = np.inf
+        for f in range(foot_joints.shape[0]):
+            q = positions[i, foot_joints[f]]
+            above = q[0] * up[0] + q[1] * up[1] + q[2] * up[2] + height - foot_heights[f]
+            if above < best[i]:  # the first of equals, as argmin
+                best[i], k[i] = above, f
+    return k, best
+
+
+@nb.njit(cache=True, nogil=True)
+def ring_add(
+    points: np.ndarray, offsets: np.ndarray, people: np.ndarray, total: np.ndarray,
+    outer: np.ndarray, count: int, feet: np.ndarray, heights: np.ndarray, ids: np.ndarray,
+) -> None:  # fmt: skip
+    """``FloorEstimator.add``'s ring buffer: feet (K, 3) with their heights (K,) and person
+    ids (K,) go into points / offsets / people (M, ...) from position ``count`` on (the oldest
+    first out, K ≤ M), and the held feet's running sum (3,) and sum of outer products (3, 3)
+    follow, in place."""
+    m = points.shape[0]
+    for n in range(feet.shape[0]):
+        at = (count + n) % m
+        if count + n >= m:  # the oldest foot leaves the sums
+            for a in range(3):
+                total[a] -= points[at, a]
+                for b in range(3):
+                    outer[a, b] -= points[at, a] * points[at, b]
+        for a in range(3):
+            total[a] += feet[n, a]
+            for b in range(3):
+                outer[a, b] += feet[n, a] * feet[n, b]
+            points[at, a] = feet[n, a]
+        offsets[at], people[at] = heights[n], ids[n]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def feet_distances(
+    positions: np.ndarray, feet: np.ndarray, foot_joints: np.ndarray, foot_heights: np.ndarray,
+    use_plane: bool, up: np.ndarray, height: float, box_h: np.ndarray, foot_px: np.ndarray,
+    log_size: np.ndarray, var_size: np.ndarray, fy: float, contact_sigma: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Each person's distance this frame (``Tracker._place``): positions (P, J, 3) from the
+    fit; feet (P,) each one's planted foot, an index into foot_joints (F,) with planted
+    heights foot_heights (F,); the floor's up (3,) and camera height; box heights box_h (P,)
+    px and the planted foot's pixel noise foot_px (P,); the learnt log size factors (P,) and
+    their variances. The size is a constant per person, refined by every floor measurement
+    of its distance (a static Kalman filter); this frame's distance fuses that size (plus
+    the fit's own jitter, 3 px of box height) with the distance at which the planted foot's
+    ray meets the floor, by their variances. The foot's noise: its pixel noise × cot(angle
+    below the horizon), plus contact_sigma over the camera height; the plane's own error is
+    common to every frame and person (and to the sizes learnt from it), so it does not weigh
+    here. use_plane False: no floor, the size alone. Returns per person the log factor on
+    the fit's distance, its sd, and the log size factor and its variance after this
+    frame."""
+    p = positions.shape[0]
+    log_d = log_size.copy()
+    sd = np.empty(p)
+    new_log = log_size.copy()
+    new_var = var_size.copy()
+    for i in range(p):
+        var_pred = var_size[i] + (3.0 / box_h[i]) ** 2
+        if not use_plane:
+            sd[i] = math.sqrt(var_pred)
+            continue
+        q = positions[i, foot_joints[feet[i]]]
+        c = foot_heights[feet[i]]
+        along_up = q[0] * up[0] + q[1] * up[1] + q[2] * up[2]
+        dist = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2)
+        sin_b = -along_up / max(dist, 1e-9)  # the foot's angle below the horizon
+        log_floor = np.log((c - height) / along_up)
+        cot_b = math.sqrt(max(1.0 - sin_b * sin_b, 0.0)) / sin_b
+        ok = sin_b > 0.02 and math.isfinite(log_floor) and abs(log_floor) < 0.7 and height > c
+        w_pred = 1.0 / var_pred
+        if not ok:
+            sd[i] = 1.0 / math.sqrt(w_pred)
+            continue
+        var_floor = (cot_b * foot_px[i] / fy) ** 2 + (contact_sigma / (height - c)) ** 2
+        w_floor = 1.0 / var_floor
+        log_d[i] = (w_floor * log_floor + w_pred * log_size[i]) / (w_floor + w_pred)
+        sd[i] = 1.0 / math.sqrt(w_floor + w_pred)
+        gain = var_size[i] / (var_size[i] + var_floor)
+        new_log[i] = log_size[i] + gain * (log_floor - log_size[i])
+        new_var[i] = (1.0 - gain) * var_size[i]
+    return log_d, sd, new_log, new_var
+
+
+@nb.njit(cache=True, nogil=True)
+def floor_roots(
+    positions: np.ndarray, log_distance: np.ndarray, sd_log: np.ndarray, foot_px: np.ndarray,
+    fx: float, rot: np.ndarray, camera_height: float, x: np.ndarray, cov: np.ndarray,
+    dt: np.ndarray, skipped: np.ndarray, fresh: np.ndarray, accel_sigma: float, gate: float,
+    max_outliers: int, manoeuvre_s: float, initial_speed_sigma: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The root's floor measurement and one step of its filter (``Tracker._place``,
+    ``roots.py``): each root (positions[:, 0], camera frame) scaled by exp(log_distance) into
+    the world frame (rot (3, 3), the camera at camera_height); its floor position measured
+    with sd horizontal distance × sd_log (+ 2 cm) along the view ray and × foot_px / fx
+    (+ 2 cm) across it; the states x (P, 4) / cov (P, 4, 4) predicted over dt (P,) and
+    corrected (skipped: measurements skipped in a row before), or started at the measurement
+    where ``fresh``. Returns the world roots (P, 3), the states, covariances and which
+    measurements were skipped (P,) bool."""
+    p = positions.shape[0]
+    root_w = np.empty((p, 3))
+    z = np.empty((p, 2))
+    r = np.empty((p, 2, 2))
+    for i in range(p):
+        s = math.exp(log_distance[i])
+        for a in range(3):
+            root_w[i, a] = s * (rot[a, 0] * positions[i, 0, 0] + rot[a, 1] * positions[i, 0, 1]
+                                + rot[a, 2] * positions[i, 0, 2])  # fmt: skip
+        root_w[i, 1] += camera_height
+        z[i, 0], z[i, 1] = root_w[i, 0], root_w[i, 2]
+        horiz = math.sqrt(z[i, 0] ** 2 + z[i, 1] ** 2)
+        ux, uz = (z[i, 0] / horiz, z[i, 1] / horiz) if horiz > 1e-6 else (0.0, 1.0)
+        a2 = (horiz * sd_log[i] + 0.02) ** 2
+        c2 = (horiz * foot_px[i] / fx + 0.02) ** 2
+        r[i, 0, 0] = a2 * ux * ux + c2 * uz * uz
+        r[i, 0, 1] = r[i, 1, 0] = (a2 - c2) * ux * uz
+        r[i, 1, 1] = a2 * uz * uz + c2 * ux * ux
+    xp, cp = cv_predict(x, cov, dt, accel_sigma)
+    xo, co, skip = cv_correct(xp, cp, z, r, skipped, gate, max_outliers, manoeuvre_s)
+    for i in range(p):
+        if fresh[i]:  # at rest at the measurement
+            xo[i] = 0.0
+            co[i] = 0.0
+            xo[i, 0], xo[i, 1] = z[i, 0], z[i, 1]
+            co[i, 0:2, 0:2] = r[i]
+            co[i, 2, 2] = co[i, 3, 3] = initial_speed_sigma**2
+            skip[i] = False
+    return root_w, xo, co, skip
+
+
+@nb.njit(cache=True, nogil=True)
+def floor_frames(
+    positions: np.ndarray, size: np.ndarray, x: np.ndarray, height: np.ndarray,
+    rot: np.ndarray, camera_height: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The placed people (P, J, 3) in the world frame and the camera frame: each person's
+    root-relative skeleton (positions, camera frame) × size (P,), turned into the world (rot
+    (3, 3)), at the filtered floor position x[:, :2] (P, 4) and root height (P,)."""
+    p, nj = positions.shape[0], positions.shape[1]
+    world = np.empty((p, nj, 3))
+    camera = np.empty((p, nj, 3))
+    for i in range(p):
+        root = (x[i, 0], height[i], x[i, 1])
+        for j in range(nj):
+            d0 = (positions[i, j, 0] - positions[i, 0, 0]) * size[i]
+            d1 = (positions[i, j, 1] - positions[i, 0, 1]) * size[i]
+            d2 = (positions[i, j, 2] - positions[i, 0, 2]) * size[i]
+            for a in range(3):
+                world[i, j, a] = root[a] + rot[a, 0] * d0 + rot[a, 1] * d1 + rot[a, 2] * d2
+            w0, w1, w2 = world[i, j, 0], world[i, j, 1] - camera_height, world[i, j, 2]
+            for a in range(3):
+                camera[i, j, a] = w0 * rot[0, a] + w1 * rot[1, a] + w2 * rot[2, a]
+    return world, camera

@@ -23,7 +23,7 @@ import numpy as np
 
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
-from xnect.tracking import roots
+from xnect.tracking import kernels, roots
 from xnect.tracking.camera import Camera, GroundPlane
 from xnect.tracking.fitting import FitProblem, FitWeights, fit, initialise, translation_from_2d
 from xnect.tracking.floor import (
@@ -693,8 +693,9 @@ class Tracker:
         """Place the fitted people (the tracks at rows; positions (P, J, 3), camera frame,
         from the reprojection fit; conf (P, J) their joints' confidence this frame) on the
         floor: feed the floor estimate with their planted feet, take each person's distance
-        from its planted foot where the floor is known (``distance_from_feet``), filter the
-        root on the floor (``_filter_roots``), and express everything in both frames."""
+        from its planted foot where the floor is known (``kernels.feet_distances``), filter
+        the root on the floor (``kernels.floor_roots``), and express everything in both
+        frames (``kernels.floor_frames``)."""
         opt, tk = self.options, self._tracks
         box_h = np.maximum(tk.box[rows, 3] - tk.box[rows, 1], 1.0)
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
@@ -711,109 +712,34 @@ class Tracker:
         var_size = np.where(has, tk.size_var[rows], opt.size_sigma**2) + opt.size_drift**2
         use_floor = opt.place_on_floor and self._floor.found
         foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
-        d = distance_from_feet(positions, feet, plane if use_floor else None, box_h, foot_px,
-                               log_size, var_size, self.camera.fy, opt)  # fmt: skip
-        tk.log_size[rows], tk.size_var[rows], tk.has_size[rows] = d.log_size, d.var_size, True
-        size = np.exp(d.log_size)
-        rot = plane.world_rotation
-        root_w = plane.to_world(positions[:, 0] * np.exp(d.log_distance)[:, None])  # (P, 3)
-        xz = root_w[:, [0, 2]]
-        horiz = np.linalg.norm(xz, axis=1)
-        r = roots.ray_covariance(
-            np.where(horiz[:, None] > 1e-6, xz, [[0.0, 1.0]]),
-            horiz * d.sd_log + 0.02,
-            horiz * foot_px / self.camera.fx + 0.02,
-        )
-        x, cov, outlier = self._filter_roots(rows, xz, r, t_us)
+        log_distance, sd_log, log_size, var_size = kernels.feet_distances(
+            positions, feet, FOOT_JOINTS, FOOT_HEIGHTS, use_floor, plane.up, plane.camera_height,
+            box_h, foot_px, log_size, var_size, self.camera.fy, opt.contact_sigma,
+        )  # fmt: skip
+        tk.log_size[rows], tk.size_var[rows], tk.has_size[rows] = log_size, var_size, True
+        size = np.exp(log_size)
+        # The root on the floor, filtered (``roots.py``); new (or re-initialised) tracks, and
+        # every track without floor placement, start at their measurement.
+        rot, ro = plane.world_rotation, opt.roots
+        fresh = ~tk.has_root[rows] | (not opt.place_on_floor)
+        root_w, x, cov, outlier = kernels.floor_roots(
+            positions, log_distance, sd_log, foot_px, self.camera.fx, rot, plane.camera_height,
+            tk.root_x[rows], tk.root_cov[rows], (t_us - tk.root_us[rows]) * 1e-6,
+            tk.root_outliers[rows], fresh, ro.accel_sigma, ro.gate, ro.max_outliers,
+            ro.manoeuvre_s, ro.initial_speed_sigma,
+        )  # fmt: skip
+        tk.root_x[rows], tk.root_cov[rows], tk.root_us[rows] = x, cov, t_us
+        tk.has_root[rows] = True
+        tk.root_outliers[rows] = np.where(outlier, tk.root_outliers[rows] + 1, 0)
         if opt.place_on_floor:
             height = tk.f_height.step(rows, root_w[:, 1:2], t_us * 1e-6)[:, 0]
         else:
             height = root_w[:, 1]
-        root_f = np.stack([x[:, 0], height, x[:, 1]], axis=1)
-        rel_w = ((positions - positions[:, :1]) * size[:, None, None]) @ rot.T
-        world = root_f[:, None] + rel_w
-        camera = (world - plane.camera_position) @ rot
+        world, camera = kernels.floor_frames(positions, size, x, height, rot,
+                                             plane.camera_height)  # fmt: skip
         sd = roots.position_sd(cov)
-        state = np.where((sd > opt.roots.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
+        state = np.where((sd > ro.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
         return _Placed(plane, camera, world, size, state, sd)
-
-    def _filter_roots(
-        self, rows: np.ndarray, xz: np.ndarray, r: np.ndarray, t_us: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One step of the floor-position filter for the tracks at rows (``roots.py``):
-        measurements xz (P, 2) with covariances r (P, 2, 2). Returns the states (P, 4),
-        covariances (P, 4, 4) and which measurements were skipped (P,) bool; new (or
-        re-initialised) tracks, and every track without floor placement, start at their
-        measurement."""
-        opt, tk = self.options, self._tracks
-        fresh = ~tk.has_root[rows] | (not opt.place_on_floor)
-        x = np.where(tk.has_root[rows][:, None], tk.root_x[rows], 0.0)
-        dt = (t_us - tk.root_us[rows]) * 1e-6
-        x, cov = roots.predict(x, tk.root_cov[rows], dt, opt.roots)
-        x, cov, outlier = roots.correct(x, cov, xz, r, tk.root_outliers[rows], opt.roots)
-        x0, cov0 = roots.start(xz, r, opt.roots)
-        x = np.where(fresh[:, None], x0, x)
-        cov = np.where(fresh[:, None, None], cov0, cov)
-        outlier &= ~fresh
-        tk.root_x[rows], tk.root_cov[rows], tk.root_us[rows] = x, cov, t_us
-        tk.has_root[rows] = True
-        tk.root_outliers[rows] = np.where(outlier, tk.root_outliers[rows] + 1, 0)
-        return x, cov, outlier
-
-
-@dataclass(frozen=True)
-class FeetDistance:
-    """Per person (P,): log_distance, the log factor on the fit's distance this frame;
-    sd_log, its standard deviation; log_size / var_size, the person's learnt log size factor
-    and its variance after this frame."""
-
-    log_distance: np.ndarray
-    sd_log: np.ndarray
-    log_size: np.ndarray
-    var_size: np.ndarray
-
-
-def distance_from_feet(
-    positions: np.ndarray,
-    feet: np.ndarray,
-    plane: GroundPlane | None,
-    box_h: np.ndarray,
-    foot_px: np.ndarray,
-    log_size: np.ndarray,
-    var_size: np.ndarray,
-    fy: float,
-    opt: TrackerOptions,
-) -> FeetDistance:
-    """Each person's distance this frame (positions (P, J, 3) from the fit; feet (P,): each
-    one's planted foot, an index into FOOT_JOINTS (``planted_feet`` over ``plane``); box
-    heights (P,) px and the planted foot's pixel noise foot_px (P,); the learnt log size
-    factors (P,) and their variances). The size is a constant per
-    person, refined by every floor measurement of its distance (a static Kalman filter); this
-    frame's distance fuses that size (plus the fit's own jitter, 3 px of box height) with the
-    distance at which the planted foot's ray meets the floor, by their variances. The foot's
-    noise: its pixel noise × cot(angle below the horizon), plus ``contact_sigma`` over the
-    camera height; the plane's own error is common to every frame and person (and to the
-    sizes learnt from it), so it does not weigh here. plane None: no floor, the size alone."""
-    var_pred = var_size + (3.0 / box_h) ** 2
-    if plane is None:
-        return FeetDistance(log_size.copy(), np.sqrt(var_pred), log_size, var_size)
-    up, h = plane.up, plane.camera_height
-    foot = positions[np.arange(len(positions)), FOOT_JOINTS[feet]]
-    c = FOOT_HEIGHTS[feet]
-    dist = np.linalg.norm(foot, axis=1)
-    sin_b = -(foot @ up) / np.maximum(dist, 1e-9)  # the foot's angle below the horizon
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_floor = np.log((c - h) / (foot @ up))
-        cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
-    var_floor = (cot_b * foot_px / fy) ** 2 + (opt.contact_sigma / (h - c)) ** 2
-    ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
-    m = np.where(ok, log_floor, 0.0)
-    var_floor = np.where(ok, var_floor, 1.0)
-    w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
-    log_distance = (w_floor * m + w_pred * log_size) / (w_floor + w_pred)
-    gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
-    return FeetDistance(log_distance, 1.0 / np.sqrt(w_floor + w_pred),
-                        log_size + gain * (m - log_size), (1.0 - gain) * var_size)  # fmt: skip
 
 
 @dataclass(frozen=True)
