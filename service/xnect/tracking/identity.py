@@ -43,30 +43,20 @@ def torso_boxes(
     """(P, J, 2) px, (P, J), fallback person boxes (P, 4) → torso boxes (P, 4) int x0, y0,
     x1, y1 clipped to the image. The box spans the confident shoulders and hips, shrunk by
     10 % horizontally; with fewer than 3 of them, the upper-middle part of the person box."""
+    f64 = np.float64
     p = joints_2d.shape[0]
-    box = np.nan_to_num(kernels.torso_box_floats(
-        np.asarray(joints_2d[:, TORSO_JOINTS], np.float64),
-        np.asarray(confidence[:, TORSO_JOINTS], np.float64),
-        np.asarray(fallback, np.float64).reshape(p, 4), min_confidence,
-    ))  # fmt: skip
-    box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, width)
-    box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, height)
-    return np.round(box).astype(np.int64).reshape(p, 4)
+    return kernels.torso_box_pixels(
+        np.asarray(joints_2d, f64), np.asarray(confidence, f64), TORSO_JOINTS,
+        np.asarray(fallback, f64).reshape(p, 4), min_confidence, width, height,
+    )  # fmt: skip
 
 
 def covered_share(torsos: np.ndarray, bodies: np.ndarray) -> np.ndarray:
     """Share of each person's torso box (P, 4) x0, y0, x1, y1 covered by the body box (P, 4)
     of anyone else (the largest single overlap; 0 alone, 1 with the torso inside another
     body): a covered torso's colours are partly someone else's."""
-    t = np.asarray(torsos, np.float64).reshape(-1, 4)
-    b = np.asarray(bodies, np.float64).reshape(-1, 4)
-    lo = np.maximum(t[:, None, :2], b[None, :, :2])  # (P, P, 2) overlap corners
-    hi = np.minimum(t[:, None, 2:], b[None, :, 2:])
-    w, h = np.moveaxis(np.clip(hi - lo, 0.0, None), -1, 0)
-    area = np.maximum((t[:, 2] - t[:, 0]) * (t[:, 3] - t[:, 1]), 1.0)
-    share = w * h / area[:, None]
-    np.fill_diagonal(share, 0.0)
-    return share.max(axis=1, initial=0.0)
+    return kernels.covered_share(np.asarray(torsos, np.float64).reshape(-1, 4),
+                                 np.asarray(bodies, np.float64).reshape(-1, 4))  # fmt: skip
 
 
 @functools.lru_cache(maxsize=8)
@@ -105,14 +95,11 @@ def appearance_histograms(
     b = np.where(((bw < 2) | (bh < 2))[:, None], 0, b)  # too small: no pixels, no appearance
     steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / max_pixels))).astype(np.int64)
     h = kernels.hs_counts(frame_bgr, b, steps, nh, ns, kernels.SDIV, kernels.HDIV)
-    if p == 0:
-        return h.astype(np.float32)
     if smooth_bins > 0:
         kh, ks = _smoothing_matrix(nh, smooth_bins), _smoothing_matrix(ns, smooth_bins)
-        h = kh[None] @ h @ ks.T[None]
-    total = h.reshape(p, -1).sum(axis=1)
-    h = h / np.where(total > 0, total, 1.0)[:, None, None]
-    return h.astype(np.float32)
+    else:
+        kh, ks = np.eye(nh), np.eye(ns)
+    return kernels.smooth_normalise(h, kh, ks)
 
 
 def appearance_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

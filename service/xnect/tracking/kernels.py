@@ -15,6 +15,7 @@ import numba as nb
 import numpy as np
 
 _FAST = {"reassoc", "contract", "nsz"}
+_MAX = float(np.finfo(np.float64).max)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
@@ -666,20 +667,23 @@ def translation_lsq(
 
 
 @nb.njit(cache=True, nogil=True)
-def torso_box_floats(
-    points: np.ndarray, confidence: np.ndarray, fallback: np.ndarray, min_confidence: float
-) -> np.ndarray:
-    """(P, 4) float torso boxes x0, y0, x1, y1 (``identity.torso_boxes`` before clipping):
-    points (P, T, 2) px and confidence (P, T) of the torso joints, fallback (P, 4) person
-    boxes. With at least 3 confident finite joints, their box shrunk by 10 % horizontally;
-    else the upper-middle part of the person box."""
-    p, t = confidence.shape
+def torso_box_pixels(
+    points: np.ndarray, confidence: np.ndarray, torso: np.ndarray, fallback: np.ndarray,
+    min_confidence: float, width: int, height: int,
+) -> np.ndarray:  # fmt: skip
+    """(P, 4) int torso boxes x0, y0, x1, y1 (``identity.torso_boxes``): points (P, J, 2)
+    px and confidence (P, J), the torso joints (T,), fallback (P, 4) person boxes. With at
+    least 3 confident finite torso joints, their box shrunk by 10 % horizontally; else the
+    upper-middle part of the person box; NaN → 0, then clipped to the image and rounded
+    (half to even)."""
+    p, t = points.shape[0], torso.shape[0]
     out = np.empty((p, 4))
     for i in range(p):
         n = 0
         lx = ly = np.inf
         hx = hy = -np.inf
-        for k in range(t):
+        for u in range(t):
+            k = torso[u]
             x, y = points[i, k, 0], points[i, k, 1]
             if confidence[i, k] >= min_confidence and math.isfinite(x) and math.isfinite(y):
                 n += 1
@@ -692,7 +696,14 @@ def torso_box_floats(
             fw, fh = x1 - x0, y1 - y0
             out[i, 0], out[i, 1] = x0 + 0.25 * fw, y0 + 0.2 * fh
             out[i, 2], out[i, 3] = x1 - 0.25 * fw, y0 + 0.55 * fh
-    return out
+    box = np.empty((p, 4), np.int64)
+    for i in range(p):
+        for a in range(4):
+            v = out[i, a]
+            v = 0.0 if math.isnan(v) else v
+            v = min(max(v, 0.0), float(width if a % 2 == 0 else height))
+            box[i, a] = np.int64(np.rint(v))
+    return box
 
 
 # --------------------------------------------------------------------------- identity
@@ -902,3 +913,107 @@ def floor_frames(
             for a in range(3):
                 camera[i, j, a] = w0 * rot[0, a] + w1 * rot[1, a] + w2 * rot[2, a]
     return world, camera
+
+
+# --------------------------------------------------------------------------- detections
+
+
+@nb.njit(cache=True, nogil=True)
+def detection_inputs(
+    joints_2d: np.ndarray, confidence: np.ndarray, joints_3d: np.ndarray, boxes: np.ndarray,
+    keep: np.ndarray, body_confidence: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+           np.ndarray, np.ndarray]:  # fmt: skip
+    """One frame's detections at rows keep (N,) as Stage III takes them (``tracker
+    ._Detections``): from joints_2d (P, J, 2) px, confidence (P, J), joints_3d (P, J, 3) m
+    and boxes (P, 4), float64 j2d (0 where not finite), conf (clipped to [0, 1]; 0 where
+    NaN or the 2D is not finite), j3d (0 where not finite) with fin3 (N, J) bool, boxes (NaN
+    → 0), the filters' inputs j2d_or_nan / j3d_or_nan (NaN where not finite), and body boxes
+    (N, 4): the box of the joints with conf ≥ body_confidence (zeros with none)."""
+    n, nj = keep.shape[0], confidence.shape[1]
+    j2d = np.zeros((n, nj, 2))
+    conf = np.zeros((n, nj))
+    j3d = np.zeros((n, nj, 3))
+    fin3 = np.zeros((n, nj), np.bool_)
+    out_boxes = np.zeros((n, 4))
+    j2d_nan = np.full((n, nj, 2), np.nan)
+    j3d_nan = np.full((n, nj, 3), np.nan)
+    bodies = np.zeros((n, 4))
+    for i in range(n):
+        k = keep[i]
+        for a in range(4):  # as np.nan_to_num
+            v = np.float64(boxes[k, a])
+            out_boxes[i, a] = 0.0 if math.isnan(v) else min(max(v, -_MAX), _MAX)
+        lx = ly = np.inf
+        hx = hy = -np.inf
+        for j in range(nj):
+            x, y = np.float64(joints_2d[k, j, 0]), np.float64(joints_2d[k, j, 1])
+            fx, fy = math.isfinite(x), math.isfinite(y)
+            if fx:
+                j2d_nan[i, j, 0] = x
+            if fy:
+                j2d_nan[i, j, 1] = y
+            c = np.float64(confidence[k, j])
+            if fx and fy and not math.isnan(c):
+                j2d[i, j, 0], j2d[i, j, 1] = x, y
+                conf[i, j] = min(max(c, 0.0), 1.0)
+                if conf[i, j] >= body_confidence:
+                    lx, ly, hx, hy = min(lx, x), min(ly, y), max(hx, x), max(hy, y)
+            elif fx and fy:
+                j2d[i, j, 0], j2d[i, j, 1] = x, y
+            p0, p1, p2 = (np.float64(joints_3d[k, j, 0]), np.float64(joints_3d[k, j, 1]),
+                          np.float64(joints_3d[k, j, 2]))  # fmt: skip
+            if math.isfinite(p0) and math.isfinite(p1) and math.isfinite(p2):
+                fin3[i, j] = True
+                j3d[i, j, 0], j3d[i, j, 1], j3d[i, j, 2] = p0, p1, p2
+                j3d_nan[i, j, 0], j3d_nan[i, j, 1], j3d_nan[i, j, 2] = p0, p1, p2
+        if math.isfinite(lx):
+            bodies[i, 0], bodies[i, 1], bodies[i, 2], bodies[i, 3] = lx, ly, hx, hy
+    return j2d, conf, j3d, fin3, out_boxes, j2d_nan, j3d_nan, bodies
+
+
+@nb.njit(cache=True, nogil=True)
+def covered_share(torsos: np.ndarray, bodies: np.ndarray) -> np.ndarray:
+    """``identity.covered_share``: per torso box (P, 4) the largest share of its area inside
+    another person's body box (P, 4)."""
+    p = torsos.shape[0]
+    out = np.zeros(p)
+    for i in range(p):
+        area = max((torsos[i, 2] - torsos[i, 0]) * (torsos[i, 3] - torsos[i, 1]), 1.0)
+        for k in range(p):
+            if k == i:
+                continue
+            w = max(min(torsos[i, 2], bodies[k, 2]) - max(torsos[i, 0], bodies[k, 0]), 0.0)
+            h = max(min(torsos[i, 3], bodies[k, 3]) - max(torsos[i, 1], bodies[k, 1]), 0.0)
+            out[i] = max(out[i], w * h / area)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def smooth_normalise(counts: np.ndarray, kh: np.ndarray, ks: np.ndarray) -> np.ndarray:
+    """Histograms (P, A, B) smoothed along both axes (kh (A, A) @ h @ ks (B, B)ᵀ) and
+    normalised to sum 1 (an empty one stays 0), as float32."""
+    p, na, nb_ = counts.shape
+    out = np.zeros((p, na, nb_), np.float32)
+    tmp = np.empty((na, nb_))
+    for i in range(p):
+        for a in range(na):
+            for b in range(nb_):
+                s = 0.0
+                for q in range(nb_):
+                    s += counts[i, a, q] * ks[b, q]
+                tmp[a, b] = s
+        total = 0.0
+        sm = np.empty((na, nb_))
+        for a in range(na):
+            for b in range(nb_):
+                s = 0.0
+                for q in range(na):
+                    s += kh[a, q] * tmp[q, b]
+                sm[a, b] = s
+                total += s
+        if total > 0:
+            for a in range(na):
+                for b in range(nb_):
+                    out[i, a, b] = sm[a, b] / total
+    return out

@@ -244,28 +244,17 @@ class _Detections:
 
     @classmethod
     def of(cls, frame_bgr: np.ndarray, poses: FramePoses, opt: TrackerOptions) -> _Detections:
-        keep = poses.scores >= opt.min_person_score
-        raw2 = poses.joints_2d[keep].astype(np.float64)
-        conf = np.clip(poses.confidence[keep].astype(np.float64), 0.0, 1.0)
-        conf[np.isnan(conf)] = 0.0
-        fin2 = np.all(np.isfinite(raw2), axis=-1)  # no finite 2D position: no 2D evidence
-        conf = np.where(fin2, conf, 0.0)
-        j2d = np.where(fin2[..., None], raw2, 0.0)
-        raw3 = poses.joints_3d[keep].astype(np.float64)
-        fin3 = np.all(np.isfinite(raw3), axis=-1)
-        j3d = np.where(fin3[..., None], raw3, 0.0)
-        boxes = np.nan_to_num(poses.boxes[keep].astype(np.float64))
+        keep = np.flatnonzero(poses.scores >= opt.min_person_score)
+        j2d, conf, j3d, fin3, boxes, j2d_or_nan, j3d_or_nan, bodies = kernels.detection_inputs(
+            poses.joints_2d, poses.confidence, poses.joints_3d, poses.boxes, keep, 0.3
+        )
         tb = torso_boxes(j2d, conf, boxes, frame_bgr.shape[1], frame_bgr.shape[0])
         hists = appearance_histograms(frame_bgr, tb, opt.appearance_smoothing)
-        covered = np.zeros(len(j2d))
-        if len(j2d) > 1:  # body boxes of the confident joints (none: empty)
-            seen = (conf >= 0.3)[..., None]
-            lo = np.where(seen, j2d, np.inf).min(axis=1)
-            hi = np.where(seen, j2d, -np.inf).max(axis=1)
-            bodies = np.where(np.isfinite(lo).all(axis=1)[:, None], np.hstack([lo, hi]), 0.0)
-            covered = covered_share(tb, bodies)
+        # The share of each torso inside someone else's body box (that of their joints with
+        # confidence ≥ 0.3; none: empty).
+        covered = covered_share(tb, bodies) if len(keep) > 1 else np.zeros(len(keep))
         return cls(
-            index=np.flatnonzero(keep),
+            index=keep,
             j2d=j2d,
             conf=conf,
             j3d=j3d,
@@ -273,8 +262,8 @@ class _Detections:
             boxes=boxes,
             scores=poses.scores[keep].astype(np.float64),
             hists=hists,
-            j2d_or_nan=np.where(np.isfinite(raw2), raw2, np.nan),
-            j3d_or_nan=np.where(fin3[..., None], raw3, np.nan),
+            j2d_or_nan=j2d_or_nan,
+            j3d_or_nan=j3d_or_nan,
             has_hist=hists.sum(axis=(1, 2)) > 0,
             covered=covered,
         )

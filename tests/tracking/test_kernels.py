@@ -1,0 +1,161 @@
+"""The compiled per-frame steps of Stage III against the numpy expressions they replaced
+(written out here as the references), on random inputs with missing values and edge cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from xnect.tracking import kernels
+from xnect.tracking.camera import GroundPlane
+from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, FloorEstimator, FloorOptions
+from xnect.tracking.identity import TORSO_JOINTS
+
+J = 28
+
+
+def _detections(rng: np.random.Generator, p: int) -> tuple[np.ndarray, ...]:
+    j2d = rng.uniform(-50, 700, (p, J, 2)).astype(np.float32)
+    conf = rng.uniform(-0.2, 1.2, (p, J)).astype(np.float32)
+    j3d = rng.normal(0, 0.5, (p, J, 3)).astype(np.float32)
+    boxes = rng.uniform(0, 600, (p, 4)).astype(np.float32)
+    for a, bad in ((j2d, np.nan), (j2d, np.inf), (conf, np.nan), (j3d, np.nan), (j3d, -np.inf)):
+        a.reshape(-1)[rng.random(a.size) < 0.08] = bad
+    boxes[0, 1], boxes[-1, 2] = np.nan, np.inf
+    return j2d, conf, j3d, boxes
+
+
+def _reference_inputs(j2d, conf, j3d, boxes, keep):  # the numpy of tracker._Detections.of
+    raw2 = j2d[keep].astype(np.float64)
+    c = np.clip(conf[keep].astype(np.float64), 0.0, 1.0)
+    c[np.isnan(c)] = 0.0
+    fin2 = np.all(np.isfinite(raw2), axis=-1)
+    c = np.where(fin2, c, 0.0)
+    p2 = np.where(fin2[..., None], raw2, 0.0)
+    raw3 = j3d[keep].astype(np.float64)
+    fin3 = np.all(np.isfinite(raw3), axis=-1)
+    seen = (c >= 0.3)[..., None]
+    lo = np.where(seen, p2, np.inf).min(axis=1)
+    hi = np.where(seen, p2, -np.inf).max(axis=1)
+    bodies = np.where(np.isfinite(lo).all(axis=1)[:, None], np.hstack([lo, hi]), 0.0)
+    return (p2, c, np.where(fin3[..., None], raw3, 0.0), fin3,
+            np.nan_to_num(boxes[keep].astype(np.float64)),
+            np.where(np.isfinite(raw2), raw2, np.nan),
+            np.where(fin3[..., None], raw3, np.nan), bodies)  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_detection_inputs_torso_boxes_and_cover_match_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    j2d, conf, j3d, boxes = _detections(rng, 7)
+    conf[2] = 0.0  # nobody confident: no body box, the fallback torso box
+    keep = np.array([0, 2, 3, 5, 6])
+    got = kernels.detection_inputs(j2d, conf, j3d, boxes, keep, 0.3)
+    for g, want in zip(got, _reference_inputs(j2d, conf, j3d, boxes, keep), strict=True):
+        np.testing.assert_array_equal(g, want)
+    p2, c, bodies = got[0], got[1], got[7]
+    # Torso boxes: the numpy of identity.torso_boxes before it was compiled.
+    floats = []
+    for i in range(len(keep)):
+        pts, cc = p2[i, TORSO_JOINTS], c[i, TORSO_JOINTS]
+        ok = (cc >= 0.3) & np.isfinite(pts).all(axis=1)
+        if ok.sum() >= 3:
+            lo, hi = pts[ok].min(axis=0), pts[ok].max(axis=0)
+            w = hi[0] - lo[0]
+            floats.append([lo[0] + 0.1 * w, lo[1], hi[0] - 0.1 * w, hi[1]])
+        else:
+            x0, y0, x1, y1 = got[4][i]
+            floats.append([x0 + 0.25 * (x1 - x0), y0 + 0.2 * (y1 - y0),
+                           x1 - 0.25 * (x1 - x0), y0 + 0.55 * (y1 - y0)])  # fmt: skip
+    want = np.nan_to_num(np.array(floats))
+    want[:, [0, 2]] = np.clip(want[:, [0, 2]], 0, 640)
+    want[:, [1, 3]] = np.clip(want[:, [1, 3]], 0, 480)
+    torsos = kernels.torso_box_pixels(p2, c, TORSO_JOINTS, got[4], 0.3, 640, 480)
+    np.testing.assert_array_equal(torsos, np.round(want).astype(np.int64))
+    # Cover: the largest share of a torso inside another body box.
+    t, b = torsos.astype(np.float64), bodies
+    lo = np.maximum(t[:, None, :2], b[None, :, :2])
+    hi = np.minimum(t[:, None, 2:], b[None, :, 2:])
+    w, h = np.moveaxis(np.clip(hi - lo, 0.0, None), -1, 0)
+    share = w * h / np.maximum((t[:, 2] - t[:, 0]) * (t[:, 3] - t[:, 1]), 1.0)[:, None]
+    np.fill_diagonal(share, 0.0)
+    np.testing.assert_array_equal(kernels.covered_share(t, b), share.max(axis=1))
+
+
+def test_histogram_smoothing_matches_numpy() -> None:
+    rng = np.random.default_rng(3)
+    counts = rng.poisson(0.5, (4, 30, 30)).astype(np.float64)
+    counts[2] = 0.0  # an empty box stays empty
+    kh, ks = rng.random((30, 30)), rng.random((30, 30))
+    h = kh[None] @ counts @ ks.T[None]
+    total = h.reshape(4, -1).sum(axis=1)
+    want = (h / np.where(total > 0, total, 1.0)[:, None, None]).astype(np.float32)
+    np.testing.assert_allclose(kernels.smooth_normalise(counts, kh, ks), want, rtol=1e-6)
+
+
+def test_planted_feet_and_placement_frames_match_numpy() -> None:
+    rng = np.random.default_rng(4)
+    pos = rng.normal(0, 1, (6, J, 3)) + np.array([0.0, 0.0, 5.0])
+    plane = GroundPlane(1.6, 0.3, -0.05)
+    above = plane.height_above(pos[:, FOOT_JOINTS]) - FOOT_HEIGHTS
+    k, h = kernels.planted_feet(pos, FOOT_JOINTS, FOOT_HEIGHTS, plane.up, plane.camera_height)
+    np.testing.assert_array_equal(k, np.argmin(above, axis=1))
+    np.testing.assert_allclose(h, above.min(axis=1), atol=1e-12)
+    size, x, height = rng.uniform(0.8, 1.2, 6), rng.normal(0, 2, (6, 4)), rng.normal(0, 1, 6)
+    rot = plane.world_rotation
+    world, camera = kernels.floor_frames(pos, size, x, height, rot, plane.camera_height)
+    root = np.stack([x[:, 0], height, x[:, 1]], axis=1)
+    want = root[:, None] + ((pos - pos[:, :1]) * size[:, None, None]) @ rot.T
+    np.testing.assert_allclose(world, want, atol=1e-12)
+    np.testing.assert_allclose(camera, (want - plane.camera_position) @ rot, atol=1e-12)
+
+
+@pytest.mark.parametrize("use_plane", [True, False])
+def test_feet_distances_match_numpy(use_plane: bool) -> None:
+    rng = np.random.default_rng(5)
+    p = 40
+    plane = GroundPlane(2.0, 0.35, 0.02)
+    pos = rng.normal(0, 0.3, (p, J, 3)) + np.c_[rng.uniform(-3, 3, p), rng.uniform(-1, 2, p),
+                                                rng.uniform(1, 15, p)][:, None]  # fmt: skip
+    pos[0, FOOT_JOINTS] = [0.0, -2.5, 0.0]  # a foot level with the camera's centre: no floor
+    feet = rng.integers(0, len(FOOT_JOINTS), p)
+    box_h, log_size = rng.uniform(30, 400, p), rng.normal(0, 0.1, p)
+    foot_px, var_size = 2.0 + 0.01 * box_h, rng.uniform(0.001, 0.02, p)
+    got = kernels.feet_distances(pos, feet, FOOT_JOINTS, FOOT_HEIGHTS, use_plane, plane.up,
+                                 plane.camera_height, box_h, foot_px, log_size, var_size,
+                                 800.0, 0.05)  # fmt: skip
+    var_pred = var_size + (3.0 / box_h) ** 2
+    if not use_plane:
+        want = (log_size, np.sqrt(var_pred), log_size, var_size)
+    else:
+        up, h = plane.up, plane.camera_height
+        foot, c = pos[np.arange(p), FOOT_JOINTS[feet]], FOOT_HEIGHTS[feet]
+        sin_b = -(foot @ up) / np.maximum(np.linalg.norm(foot, axis=1), 1e-9)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_floor = np.log((c - h) / (foot @ up))
+            cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
+        var_floor = (cot_b * foot_px / 800.0) ** 2 + (0.05 / (h - c)) ** 2
+        ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
+        assert 0 < ok.sum() < p
+        m, var_floor = np.where(ok, log_floor, 0.0), np.where(ok, var_floor, 1.0)
+        w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
+        gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
+        want = ((w_floor * m + w_pred * log_size) / (w_floor + w_pred),
+                1.0 / np.sqrt(w_floor + w_pred), log_size + gain * (m - log_size),
+                (1.0 - gain) * var_size)  # fmt: skip
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-15)
+
+
+def test_the_floor_ring_keeps_the_sums_of_the_feet_it_holds() -> None:
+    rng = np.random.default_rng(6)
+    est = FloorEstimator(FloorOptions(max_points=50, min_points=10**6))  # never refits
+    held = []
+    for _ in range(40):
+        n = int(rng.integers(0, 5))
+        feet = rng.normal(0, 1, (n, 3))
+        est.add(feet, np.full(n, 0.08), np.arange(n))
+        held = (held + list(feet))[-50:]
+    h = np.array(held)
+    np.testing.assert_allclose(est._sum, h.sum(axis=0), atol=1e-9)
+    np.testing.assert_allclose(est._outer, h.T @ h, atol=1e-9)
+    np.testing.assert_array_equal(np.sort(est._points[: len(h)], axis=0), np.sort(h, axis=0))
