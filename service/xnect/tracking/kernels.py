@@ -559,6 +559,41 @@ def one_euro_step(
     return out, out_dx
 
 
+@nb.njit(cache=True, nogil=True)
+def one_euro_rows(
+    rows: np.ndarray, x: np.ndarray, t: float, bank_x: np.ndarray, bank_dx: np.ndarray,
+    bank_t: np.ndarray, bank_dt: np.ndarray, started: np.ndarray, min_cutoff: float,
+    beta: float, d_cutoff: float,
+) -> np.ndarray:  # fmt: skip
+    """``OneEuroBank.step`` in place on the bank's state (N rows of K values: bank_x,
+    bank_dx (N, K), bank_t, bank_dt (N,), started (N,) bool): rows (R,) take x (R, K) at t
+    seconds. A row not started starts at x (0 where not finite); a started one runs one 1€
+    step (``one_euro_step``) over t − its last time (its previous dt when that is not
+    positive). Returns the filtered rows (R, K)."""
+    r = rows.shape[0]
+    out = np.empty(x.shape)
+    for u in range(r):
+        i = rows[u]
+        if not started[i]:
+            for j in range(x.shape[1]):
+                v = x[u, j]
+                out[u, j] = v if math.isfinite(v) else 0.0
+            bank_x[i] = out[u]
+            bank_dx[i] = 0.0
+            bank_t[i] = t
+            started[i] = True
+            continue
+        dt = t - bank_t[i]
+        if not dt > 0:
+            dt = bank_dt[i]
+        new, new_dx = one_euro_step(x[u : u + 1], bank_x[i : i + 1], bank_dx[i : i + 1],
+                                    np.full(1, dt), min_cutoff, beta, d_cutoff)  # fmt: skip
+        out[u] = new[0]
+        bank_x[i], bank_dx[i] = new[0], new_dx[0]
+        bank_t[i], bank_dt[i] = t, dt
+    return out
+
+
 # --------------------------------------------------------------------------- floor roots
 
 
@@ -1017,3 +1052,72 @@ def smooth_normalise(counts: np.ndarray, kh: np.ndarray, ks: np.ndarray) -> np.n
                 for b in range(nb_):
                     out[i, a, b] = sm[a, b] / total
     return out
+
+
+# --------------------------------------------------------------------------- tracks
+
+
+@nb.njit(cache=True, nogil=True)
+def absorb(
+    seen: np.ndarray, rows: np.ndarray, t_us: int, last_us: np.ndarray, hits: np.ndarray,
+    frames: np.ndarray, velocity: np.ndarray, raw_2d: np.ndarray, conf: np.ndarray,
+    raw_3d: np.ndarray, finite_3d: np.ndarray, box: np.ndarray, score: np.ndarray,
+    detection: np.ndarray, appearance: np.ndarray, appearance_us: np.ndarray,
+    appearance_n: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray,
+    det_index: np.ndarray, det_j2d: np.ndarray, det_conf: np.ndarray, det_j3d: np.ndarray,
+    det_fin3: np.ndarray, det_boxes: np.ndarray, det_scores: np.ndarray,
+    det_hists: np.ndarray, det_has_hist: np.ndarray, det_covered: np.ndarray,
+    parents: np.ndarray, refresh_s: float, max_covered: float, appearance_frames: int,
+    bone_frames: int,
+) -> None:  # fmt: skip
+    """``Tracker._absorb`` up to activation, in place on the track fields (``tracker
+    ._FIELDS``): each seen track (rows of the table, unique) takes its detection (rows of
+    the frame's detections): its 2D velocity (px/s over the joints confident (≥ 0.3) in
+    both frames, at least 3, halfway to the last), raw inputs, appearance (the running mean
+    of the histograms of its first ``appearance_frames`` uncovered torsos, again after each
+    ``refresh_s``) and, while it is young (≤ ``bone_frames`` frames), its bone lengths."""
+    nj = conf.shape[1]
+    for u in range(seen.shape[0]):
+        k, d = seen[u], rows[u]
+        dt = (t_us - last_us[k]) * 1e-6
+        n = 0
+        sx = sy = 0.0
+        for j in range(nj):
+            if conf[k, j] >= 0.3 and det_conf[d, j] >= 0.3:
+                n += 1
+                sx += det_j2d[d, j, 0] - raw_2d[k, j, 0]
+                sy += det_j2d[d, j, 1] - raw_2d[k, j, 1]
+        if hits[k] > 0 and dt > 0 and n >= 3:
+            velocity[k, 0] = 0.5 * velocity[k, 0] + 0.5 * (sx / n / dt)
+            velocity[k, 1] = 0.5 * velocity[k, 1] + 0.5 * (sy / n / dt)
+        last_us[k] = t_us
+        detection[k] = det_index[d]
+        hits[k] += 1
+        frames[k] += 1
+        raw_2d[k] = det_j2d[d]
+        conf[k] = det_conf[d]
+        raw_3d[k] = det_j3d[d]
+        finite_3d[k] = det_fin3[d]
+        box[k] = det_boxes[d]
+        score[k] = det_scores[d]
+        if (t_us - appearance_us[k]) * 1e-6 >= refresh_s:
+            appearance_us[k], appearance_n[k] = t_us, 0
+        clear = det_has_hist[d] and det_covered[d] <= max_covered
+        if clear and appearance_n[k] < appearance_frames:
+            a = np.float32(appearance_n[k])
+            if a > 0:
+                appearance[k] = (appearance[k] * a + det_hists[d]) / (a + np.float32(1.0))
+            else:
+                appearance[k] = det_hists[d]
+            appearance_n[k] += 1
+        if frames[k] <= bone_frames:
+            for j in range(nj):
+                par = parents[j]
+                if par < 0 or not (det_fin3[d, j] and det_fin3[d, par]):
+                    continue
+                bone_sum[k, j] += math.sqrt(
+                    (det_j3d[d, j, 0] - det_j3d[d, par, 0]) ** 2
+                    + (det_j3d[d, j, 1] - det_j3d[d, par, 1]) ** 2
+                    + (det_j3d[d, j, 2] - det_j3d[d, par, 2]) ** 2
+                )
+                bone_count[k, j] += 1.0

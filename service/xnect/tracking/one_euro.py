@@ -85,32 +85,13 @@ class OneEuroBank:
                 f"OneEuroBank.step: expected values of shape {(len(rows), *self.shape)}, "
                 f"got {x.shape}"
             )
-        started = self.started[rows]
-        if started.all():  # the usual frame: every row going
-            return self._step_going(rows, x, t)
-        out = np.empty_like(x)
-        first = ~started
-        if first.any():
-            r = rows[first]
-            out[first] = np.where(np.isfinite(x[first]), x[first], 0.0)
-            self.x[r], self.dx[r], self.t[r], self.started[r] = out[first], 0.0, t, True
-        if started.any():
-            out[started] = self._step_going(rows[started], x[started], t)
-        return out
-
-    def _step_going(self, rows: np.ndarray, x: np.ndarray, t: float) -> np.ndarray:
-        n = len(rows)
-        dt = t - self.t[rows]
-        dt = np.where(dt > 0, dt, self.dt[rows])
-        p = self.params
-        new, new_dx = kernels.one_euro_step(
-            x.reshape(n, -1), self.x[rows].reshape(n, -1), self.dx[rows].reshape(n, -1), dt,
-            p.min_cutoff, p.beta, p.d_cutoff,
+        n, p = len(rows), self.params
+        out = kernels.one_euro_rows(
+            rows, x.reshape(n, -1), float(t), self.x.reshape(len(self), -1),
+            self.dx.reshape(len(self), -1), self.t, self.dt, self.started, p.min_cutoff, p.beta,
+            p.d_cutoff,
         )  # fmt: skip
-        out = new.reshape(n, *self.shape)
-        self.x[rows], self.dx[rows] = out, new_dx.reshape(n, *self.shape)
-        self.t[rows], self.dt[rows] = t, dt
-        return out
+        return out.reshape(n, *self.shape)
 
 
 class OneEuroFilter:

@@ -505,43 +505,19 @@ class Tracker:
         velocity, raw inputs, appearance (the mean histogram of its first appearance_frames
         frames with an uncovered torso, again after each appearance_refresh_s: one small
         torso's histogram is noisy), bone lengths over its first bone_frames frames,
-        activation and id; then the 1€ filters of its 2D and 3D input."""
+        activation and id (``kernels.absorb``, compiled, up to activation); then the 1€
+        filters of its 2D and 3D input."""
         opt, tk = self.options, self._tracks
         if not len(seen):
             return
-        # 2D velocity (px/s of the joints seen in both frames, at least 3).
-        dt = (t_us - tk.last_us[seen]) * 1e-6
-        both = (tk.conf[seen] >= 0.3) & (det.conf[rows] >= 0.3)
-        n = both.sum(axis=1)
-        moved = np.where(both[..., None], det.j2d[rows] - tk.raw_2d[seen], 0)
-        shift = moved.sum(axis=1) / np.maximum(n, 1)[:, None]
-        had = (tk.hits[seen] > 0) & (dt > 0) & (n >= 3)
-        v = shift / np.where(had, dt, 1.0)[:, None]
-        tk.velocity[seen[had]] = 0.5 * tk.velocity[seen[had]] + 0.5 * v[had]
-        tk.last_us[seen] = t_us
-        tk.detection[seen] = det.index[rows]
-        tk.hits[seen] += 1
-        tk.frames[seen] += 1
-        tk.raw_2d[seen], tk.conf[seen] = det.j2d[rows], det.conf[rows]
-        tk.raw_3d[seen], tk.finite_3d[seen] = det.j3d[rows], det.fin3[rows]
-        tk.box[seen], tk.score[seen] = det.boxes[rows], det.scores[rows]
-        # Appearance.
-        refresh = seen[(t_us - tk.appearance_us[seen]) * 1e-6 >= opt.appearance_refresh_s]
-        tk.appearance_us[refresh], tk.appearance_n[refresh] = t_us, 0
-        clear = det.has_hist[rows] & (det.covered[rows] <= opt.appearance_max_covered)
-        learn = clear & (tk.appearance_n[seen] < opt.appearance_frames)
-        at, hist = seen[learn], det.hists[rows[learn]]
-        a = tk.appearance_n[at].astype(np.float32)[:, None, None]
-        tk.appearance[at] = np.where(a > 0, (tk.appearance[at] * a + hist) / (a + 1), hist)
-        tk.appearance_n[at] += 1
-        # Bone lengths of the tracks still learning them.
-        par = np.maximum(_PARENT_ARR, 0)
-        j3d, fin3 = det.j3d[rows], det.fin3[rows]
-        bones = np.linalg.norm(j3d - j3d[:, par], axis=2)
-        bone_ok = fin3 & fin3[:, par] & (_PARENT_ARR >= 0)
-        young = tk.frames[seen] <= opt.bone_frames
-        tk.bone_sum[seen[young]] += np.where(bone_ok[young], bones[young], 0.0)
-        tk.bone_count[seen[young]] += bone_ok[young]
+        kernels.absorb(
+            seen, rows, t_us, tk.last_us, tk.hits, tk.frames, tk.velocity, tk.raw_2d, tk.conf,
+            tk.raw_3d, tk.finite_3d, tk.box, tk.score, tk.detection, tk.appearance,
+            tk.appearance_us, tk.appearance_n, tk.bone_sum, tk.bone_count, det.index, det.j2d,
+            det.conf, det.j3d, det.fin3, det.boxes, det.scores, det.hists, det.has_hist,
+            det.covered, _PARENT_ARR, opt.appearance_refresh_s, opt.appearance_max_covered,
+            opt.appearance_frames, opt.bone_frames,
+        )  # fmt: skip
         # Activation (the tracker's first frame activates at once) and ids, in track order.
         ready = (tk.hits[seen] >= opt.min_hits) | (self._frames == 0)
         tk.state[seen[(tk.state[seen] == TENTATIVE) & ready]] = ACTIVE
