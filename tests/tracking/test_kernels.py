@@ -159,3 +159,72 @@ def test_the_floor_ring_keeps_the_sums_of_the_feet_it_holds() -> None:
     np.testing.assert_allclose(est._sum, h.sum(axis=0), atol=1e-9)
     np.testing.assert_allclose(est._outer, h.T @ h, atol=1e-9)
     np.testing.assert_array_equal(np.sort(est._points[: len(h)], axis=0), np.sort(h, axis=0))
+
+
+def test_match_cost_matches_the_dissimilarities_it_sums() -> None:
+    from xnect.tracking.identity import MatchWeights, appearance_distance, pose_distances
+
+    rng = np.random.default_rng(7)
+    n, m = 4, 5
+    hists = rng.random((n, 30, 30)).astype(np.float32)
+    hists /= hists.sum(axis=(1, 2), keepdims=True)
+    app = rng.random((m, 30, 30)).astype(np.float32)
+    app /= app.sum(axis=(1, 2), keepdims=True)
+    app[1] = 0.0  # a track with no appearance yet
+    base = rng.uniform(100, 500, (1, J, 2))
+    j2d, raw = base + rng.normal(0, 15, (n, J, 2)), base + rng.normal(0, 15, (m, J, 2))
+    conf, tconf = rng.random((n, J)), rng.random((m, J))
+    tconf[2] = 0.0  # no joint in common: the 2D distance is "big", outside the gate
+    j3d, raw3 = rng.normal(0, 0.3, (n, J, 3)), rng.normal(0, 0.3, (m, J, 3))
+    vel, dt, box_h = rng.normal(0, 30, (m, 2)), rng.uniform(0.03, 0.5, m), rng.uniform(50, 300, m)
+    w = MatchWeights()
+    got = kernels.match_cost(hists, j2d, conf, j3d, app, raw, vel, dt, tconf, box_h, raw3,
+                             w.appearance, w.pose_2d, w.pose_3d, w.max_cost, w.gate_2d, 0.3,
+                             1e6)  # fmt: skip
+    d2, d3 = pose_distances(j2d, conf, raw + vel[:, None] * dt[:, None, None], tconf, box_h,
+                            j3d, raw3)  # fmt: skip
+    cost = w.appearance * appearance_distance(hists, app) + w.pose_2d * d2 + w.pose_3d * d3
+    want = np.where((d2 > w.gate_2d) | (cost > w.max_cost), np.inf, cost)
+    assert np.isinf(want).any() and np.isfinite(want).any()
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_warm_start_matches_the_closed_form_translation() -> None:
+    from xnect.tracking.camera import Camera
+    from xnect.tracking.fitting import FitProblem, translation_from_2d, warm_start
+    from xnect.tracking.kinematics import (
+        NUM_DOFS,
+        bone_offsets,
+        forward_kinematics,
+        rest_lengths,
+    )
+
+    rng = np.random.default_rng(8)
+    p, cam = 5, Camera.from_fov(1280, 720)
+    theta = rng.normal(0, 0.3, (p, NUM_DOFS))
+    theta[:, 2] = rng.uniform(2, 8, p)
+    off = bone_offsets(np.tile(rest_lengths(), (p, 1)))
+    moved = theta.copy()
+    moved[:, 0:3] += [0.3, -0.1, 0.5]  # the people moved since the last frame
+    target = cam.project(forward_kinematics(moved, off).positions)
+    conf = rng.uniform(0.2, 1.0, (p, J))
+    conf[3, 2:] = 0.0  # too few joints: the translation is kept as it was
+    prob = FitProblem.new(off, np.zeros((p, J, 3)), target, conf,
+                          scale=rng.uniform(0.9, 1.1, p))  # fmt: skip
+    rel = forward_kinematics(theta, prob.offsets).positions - theta[:, None, 0:3]
+    t0 = translation_from_2d(prob.scale[:, None, None] * rel, prob.target_2d, prob.weight_2d,
+                             cam, fallback_depth=None)  # fmt: skip
+    want = theta.copy()
+    ok = np.isfinite(t0).all(axis=1)
+    want[ok, 0:3] = t0[ok]
+    assert ok.sum() == p - 1
+    np.testing.assert_allclose(warm_start(theta, prob, cam), want, atol=1e-9)
+
+
+def test_principal_extents_match_numpy() -> None:
+    from xnect.tracking.floor import _extents
+
+    pts = np.random.default_rng(9).normal(0, 1, (200, 3)) * [3.0, 1.0, 0.01]
+    cov = np.cov(pts.T, bias=True)
+    want = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0, None))
+    np.testing.assert_allclose(_extents(pts.sum(axis=0), pts.T @ pts, 200), want, atol=1e-9)

@@ -364,6 +364,16 @@ def translation_from_2d(
     return t
 
 
+def warm_start(theta: np.ndarray, prob: FitProblem, camera: Camera) -> np.ndarray:
+    """Poses θ (P, D) re-placed on prob's 2D: each person's root translation from
+    ``translation_from_2d`` (no fallback: kept where it is defined), in one compiled pass
+    (``kernels.warm_start``). Returns the new θ (P, D)."""
+    return kernels.warm_start(
+        np.asarray(theta, np.float64), prob.offsets, prob.scale, prob.target_2d,
+        prob.weight_2d, _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, DOF_LAYOUT.kind == 1,
+    )  # fmt: skip
+
+
 def initialise(
     prob: FitProblem,
     camera: Camera,

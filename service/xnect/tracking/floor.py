@@ -118,9 +118,8 @@ def _up(pitch: np.ndarray | float, roll: np.ndarray | float) -> np.ndarray:
 def _extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarray:
     """(3,) root-mean-square extents along their principal axes, largest first, of n points
     given by their sum (3,) and the sum of their outer products (3, 3)."""
-    mean = total / n
-    cov = outer / n - np.outer(mean, mean)
-    return np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None))
+    return kernels.principal_extents(np.asarray(total, np.float64),
+                                     np.asarray(outer, np.float64), int(n))  # fmt: skip
 
 
 def _covers_an_area(total: np.ndarray, outer: np.ndarray, n: int, side: float = 0.5) -> bool:

@@ -9,7 +9,8 @@ joints, normalised to sum 1. Dissimilarities:
   scale (the 2D box height), so it is resolution independent;
 * 3D pose: mean root-relative joint distance in metres (both in ``pose_distances``).
 
-The assignment minimises the weighted sum with ``scipy.optimize.linear_sum_assignment``;
+The assignment minimises the weighted sum (``MatchWeights``; a frame's whole cost matrix in
+one compiled pass, ``kernels.match_cost``) with ``scipy.optimize.linear_sum_assignment``;
 pairs above the dissimilarity threshold (or outside the gates) stay unmatched: people
 entering, leaving, or hidden.
 """
@@ -155,16 +156,6 @@ class MatchWeights:
         for k, v in self.__dict__.items():
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"MatchWeights.{k}: expected a finite value >= 0, got {v}")
-
-
-def combined_cost(
-    app: np.ndarray, d2: np.ndarray, d3: np.ndarray, weights: MatchWeights
-) -> np.ndarray:
-    """(N, M) dissimilarities → (N, M) weighted cost, +inf outside the 2D gate or above the
-    threshold."""
-    cost = weights.appearance * app + weights.pose_2d * d2 + weights.pose_3d * d3
-    bad = (d2 > weights.gate_2d) | (cost > weights.max_cost)
-    return np.where(bad, np.inf, cost)
 
 
 def assign(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

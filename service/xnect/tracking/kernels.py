@@ -1121,3 +1121,90 @@ def absorb(
                     + (det_j3d[d, j, 2] - det_j3d[d, par, 2]) ** 2
                 )
                 bone_count[k, j] += 1.0
+
+
+@nb.njit(cache=True, nogil=True)
+def warm_start(
+    theta: np.ndarray, offsets: np.ndarray, scale: np.ndarray, target_2d: np.ndarray,
+    weight_2d: np.ndarray, camera: np.ndarray, parents: np.ndarray, dof_joint: np.ndarray,
+    dof_axis: np.ndarray, rotation: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """Last frame's poses θ (P, D) re-placed on this frame's 2D (``Tracker._fit``): each
+    posed, scaled root-relative skeleton (offsets (P, J, 3), scale (P,)) gets the closed-form
+    root translation of ``fitting.translation_from_2d`` (targets (P, J, 2) px with weights
+    (P, J); camera fx, fy, cx, cy), kept where at least 3 joints weigh > 0.05 and the
+    solution is finite and ≥ 0.3 m in front of the camera. Returns the new θ (P, D)."""
+    p, nj = offsets.shape[0], offsets.shape[1]
+    out = theta.copy()
+    local = np.empty((1, nj, 3, 3))
+    world = np.empty((1, nj, 3, 3))
+    rel = np.empty((1, nj, 3))
+    axes = np.empty((1, nj, 3, 3))
+    du = np.empty((1, nj))
+    dv = np.empty((1, nj))
+    w = np.empty((1, nj))
+    for i in range(p):
+        angles = _angles_one(theta[i], dof_joint, dof_axis, rotation, nj)
+        _fk_one(angles, offsets[i], parents, local[0], world[0], rel[0], axes[0])
+        enough = 0
+        for j in range(nj):
+            for a in range(3):
+                rel[0, j, a] *= scale[i]
+            du[0, j] = target_2d[i, j, 0] - camera[2]
+            dv[0, j] = target_2d[i, j, 1] - camera[3]
+            w[0, j] = weight_2d[i, j]
+            enough += weight_2d[i, j] > 0.05
+        t = translation_lsq(rel, du, dv, w, camera[0], camera[1])[0]
+        if enough >= 3 and np.isfinite(t).all() and t[2] >= 0.3:
+            out[i, 0:3] = t
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def match_cost(
+    hists: np.ndarray, j2d: np.ndarray, conf: np.ndarray, j3d: np.ndarray,
+    appearance: np.ndarray, raw_2d: np.ndarray, velocity: np.ndarray, dt: np.ndarray,
+    track_conf: np.ndarray, box_h: np.ndarray, raw_3d: np.ndarray, w_app: float, w_2d: float,
+    w_3d: float, max_cost: float, gate_2d: float, min_confidence: float, big: float,
+) -> np.ndarray:  # fmt: skip
+    """The first matching stage's cost (N, M) of N detections against M tracks
+    (``Tracker._match``): the weighted sum of the appearance (``identity
+    .appearance_distance`` of the histograms (N, A, B) against the tracks' (M, A, B)), 2D
+    and 3D pose dissimilarities (``identity.pose_distances``: the tracks' last raw 2D moved
+    by their velocity (M, 2) px/s over dt (M,) s, scaled by their box heights (M,)), +inf
+    outside the 2D gate or above max_cost."""
+    n, m = hists.shape[0], appearance.shape[0]
+    k = hists.shape[1] * hists.shape[2]
+    sa = np.sqrt(hists.reshape(n, k).astype(np.float64))
+    sb = np.sqrt(appearance.reshape(m, k).astype(np.float64))
+    predicted = np.empty(raw_2d.shape)
+    for b in range(m):
+        for j in range(raw_2d.shape[1]):
+            predicted[b, j, 0] = raw_2d[b, j, 0] + velocity[b, 0] * dt[b]
+            predicted[b, j, 1] = raw_2d[b, j, 1] + velocity[b, 1] * dt[b]
+    d2, d3 = pose_distances(j2d, conf, predicted, track_conf, box_h, j3d, raw_3d,
+                            min_confidence, big)  # fmt: skip
+    cost = np.empty((n, m))
+    for a in range(n):
+        for b in range(m):
+            bc, ta, tb = 0.0, 0.0, 0.0
+            for q in range(k):
+                bc += sa[a, q] * sb[b, q]
+                ta += sa[a, q]
+                tb += sb[b, q]
+            app = 1.0 if ta == 0 or tb == 0 else math.sqrt(min(max(1.0 - bc, 0.0), 1.0))
+            c = w_app * app + w_2d * d2[a, b] + w_3d * d3[a, b]
+            cost[a, b] = np.inf if d2[a, b] > gate_2d or c > max_cost else c
+    return cost
+
+
+@nb.njit(cache=True, nogil=True)
+def principal_extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarray:
+    """``floor._extents``: (3,) root-mean-square extents along the principal axes, largest
+    first, of n points given by their sum (3,) and sum of outer products (3, 3)."""
+    cov = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            cov[a, b] = outer[a, b] / n - (total[a] / n) * (total[b] / n)
+    ev = np.linalg.eigvalsh(cov)
+    return np.sqrt(np.maximum(ev[::-1], 0.0))

@@ -25,7 +25,7 @@ from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from xnect.tracking import kernels, roots
 from xnect.tracking.camera import Camera, GroundPlane
-from xnect.tracking.fitting import FitProblem, FitWeights, fit, initialise, translation_from_2d
+from xnect.tracking.fitting import FitProblem, FitWeights, fit, initialise, warm_start
 from xnect.tracking.floor import (
     FOOT_HEIGHTS,
     FOOT_JOINTS,
@@ -39,7 +39,6 @@ from xnect.tracking.identity import (
     appearance_distance,
     appearance_histograms,
     assign,
-    combined_cost,
     covered_share,
     pose_distances,
     torso_boxes,
@@ -452,9 +451,14 @@ class Tracker:
         det_of = np.full(len(tk), -1, np.int64)
         unmatched = np.arange(det.size)
         if recent.size and det.size:
-            d2, d3 = self._pose_distances(det, np.arange(det.size), recent, t_us)
-            app = appearance_distance(det.hists, tk.appearance[recent])
-            matches, unmatched, _ = assign(combined_cost(app, d2, d3, opt.match))
+            m = opt.match
+            cost = kernels.match_cost(
+                det.hists, det.j2d, det.conf, det.j3d, tk.appearance[recent], tk.raw_2d[recent],
+                tk.velocity[recent], age[recent], tk.conf[recent],
+                np.maximum(tk.box[recent, 3] - tk.box[recent, 1], 1.0), tk.raw_3d[recent],
+                m.appearance, m.pose_2d, m.pose_3d, m.max_cost, m.gate_2d, 0.3, 1e6,
+            )  # fmt: skip
+            matches, unmatched, _ = assign(cost)
             rows = recent[matches[:, 1]]
             det_of[rows] = matches[:, 0]
             self._revive(rows[tk.state[rows] == LOST], reinit=False)
@@ -579,14 +583,9 @@ class Tracker:
         if not len(old):
             return
         prob = self._problem(old, with_prev=True)
-        theta0 = tk.theta[old]
         # Warm start: last frame's pose, re-placed in closed form on this frame's 2D (the root
         # moves most between frames; LM then refines everything).
-        rel = forward_kinematics(theta0, prob.offsets).positions - theta0[:, None, 0:3]
-        t0 = translation_from_2d(prob.scale[:, None, None] * rel, prob.target_2d,
-                                 prob.weight_2d, self.camera, fallback_depth=None)  # fmt: skip
-        ok = np.isfinite(t0).all(axis=1)
-        theta0[ok, 0:3] = t0[ok]
+        theta0 = warm_start(tk.theta[old], prob, self.camera)
         res = fit(theta0, prob, self.camera, opt.weights, max_iter=opt.fit_iterations)
         assert res.rms_3d is not None
         tk.theta_prev[old], tk.has_prev[old] = tk.theta[old], True
@@ -745,3 +744,5 @@ def warm_up(frames: int = 3) -> None:
             height=height,
         )
         tracker.update(image, poses, 1 + i * 33_333)
+    # The floor's area check, first asked once a stream holds enough feet.
+    kernels.principal_extents(np.zeros(3), np.eye(3), 1)
