@@ -228,3 +228,44 @@ def test_principal_extents_match_numpy() -> None:
     cov = np.cov(pts.T, bias=True)
     want = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0, None))
     np.testing.assert_allclose(_extents(pts.sum(axis=0), pts.T @ pts, 200), want, atol=1e-9)
+
+
+def test_track_problem_and_posed_match_their_numpy() -> None:
+    from xnect.tracking.camera import Camera
+    from xnect.tracking.fitting import JOINT_WEIGHTS_2D, FitProblem, posed
+    from xnect.tracking.kinematics import (
+        NUM_DOFS,
+        bone_offsets,
+        forward_kinematics,
+        rest_lengths,
+    )
+
+    rng = np.random.default_rng(10)
+    n, rows = 6, np.array([4, 1, 2])
+    bone_sum, bone_count = rng.uniform(0, 3, (n, J)), rng.integers(0, 4, (n, J)).astype(float)
+    in_3d, in_2d, conf = (
+        rng.normal(0, 0.4, (n, J, 3)),
+        rng.uniform(0, 700, (n, J, 2)),
+        rng.random((n, J)),
+    )
+    fin3 = rng.random((n, J)) > 0.2
+    in_2d[1, 3, 0], conf[2, 5], conf[4, 6] = np.nan, np.nan, 1.5
+    rest = rest_lengths()
+    unit = bone_offsets(np.ones((1, J)))[0]
+    got = kernels.track_problem(rows, bone_sum, bone_count, rest, unit, fin3, in_3d, in_2d,
+                                conf, JOINT_WEIGHTS_2D)  # fmt: skip
+    count = bone_count[rows]
+    lengths = np.where(count > 0, bone_sum[rows] / np.maximum(count, 1), rest)
+    want = FitProblem.new(bone_offsets(lengths), np.where(fin3[rows][..., None], in_3d[rows],
+                          np.nan), in_2d[rows], conf[rows])  # fmt: skip
+    for g, w in zip(got, (want.offsets, want.target_3d, want.weight_3d, want.target_2d,
+                          want.weight_2d), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(g, w)
+    theta = rng.normal(0, 0.4, (3, NUM_DOFS))
+    theta[:, 2] = [3.0, 0.0, -1.0]  # a root at and behind the camera: projected at 1 mm
+    scale, cam = rng.uniform(0.9, 1.1, 3), Camera.from_fov(640, 480)
+    pos, quats, px = posed(theta, want.offsets, scale, cam)
+    pose = forward_kinematics(theta, want.offsets, scale)
+    np.testing.assert_allclose(pos, pose.positions, atol=1e-12)
+    np.testing.assert_allclose(quats, pose.quaternions(), atol=1e-12)
+    np.testing.assert_allclose(px, cam.project(pose.positions), atol=1e-9)

@@ -173,6 +173,7 @@ class FitResult:
 
 
 _ROOT_T = DOF_LAYOUT.kind == 0
+_ROTATION = DOF_LAYOUT.kind == 1  # (D,) bool: the rotation DOFs
 _ROOT_DOFS = np.arange(NUM_DOFS) < 6
 _TZ = DOF_LAYOUT.index("root_tz")
 
@@ -254,7 +255,7 @@ def fit(
             theta0.astype(np.float64), prob.offsets, _PARENTS, prob.scale, prob.target_3d,
             np.sqrt(weights.w3d * prob.weight_3d), prob.target_2d,
             np.sqrt(weights.w2d * prob.weight_2d), _camera(camera), JOINT_DOFS, DOF_JOINT,
-            DOF_AXIS, DOF_LAYOUT.kind == 1, DOF_LAYOUT.lower, DOF_LAYOUT.upper, prob.theta_prev,
+            DOF_AXIS, _ROTATION, DOF_LAYOUT.lower, DOF_LAYOUT.upper, prob.theta_prev,
             prob.theta_prev2, prob.has_prev, prob.has_prev2, _TZ, _reg_weights(weights),
             fmask, max_iter, tol, lam0, damping_floor,
         )  # fmt: skip
@@ -364,13 +365,26 @@ def translation_from_2d(
     return t
 
 
+def posed(
+    theta: np.ndarray, offsets: np.ndarray, scale: np.ndarray, camera: Camera
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fitted poses θ (P, D) with offsets (P, J, 3) and size factors (P,) → joint positions
+    (P, J, 3) camera frame (``forward_kinematics``), parent-relative quaternions (P, J, 4)
+    x, y, z, w (``Pose.quaternions``) and projections (P, J, 2) px (``Camera.project``), in
+    one compiled pass (``kernels.posed``)."""
+    return kernels.posed(
+        np.asarray(theta, np.float64), np.asarray(offsets, np.float64),
+        np.asarray(scale, np.float64), _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, _ROTATION,
+    )  # fmt: skip
+
+
 def warm_start(theta: np.ndarray, prob: FitProblem, camera: Camera) -> np.ndarray:
     """Poses θ (P, D) re-placed on prob's 2D: each person's root translation from
     ``translation_from_2d`` (no fallback: kept where it is defined), in one compiled pass
     (``kernels.warm_start``). Returns the new θ (P, D)."""
     return kernels.warm_start(
         np.asarray(theta, np.float64), prob.offsets, prob.scale, prob.target_2d,
-        prob.weight_2d, _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, DOF_LAYOUT.kind == 1,
+        prob.weight_2d, _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, _ROTATION,
     )  # fmt: skip
 
 

@@ -1208,3 +1208,69 @@ def principal_extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarra
             cov[a, b] = outer[a, b] / n - (total[a] / n) * (total[b] / n)
     ev = np.linalg.eigvalsh(cov)
     return np.sqrt(np.maximum(ev[::-1], 0.0))
+
+
+@nb.njit(cache=True, nogil=True)
+def track_problem(
+    rows: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray, rest_lengths: np.ndarray,
+    rest_unit: np.ndarray, finite_3d: np.ndarray, in_3d: np.ndarray, in_2d: np.ndarray,
+    conf: np.ndarray, joint_weights_2d: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The fit's inputs for the tracks at rows (``Tracker._problem`` as ``FitProblem.new``
+    builds them): offsets (R, J, 3), the rest directions (J, 3) × each bone's learnt mean
+    length (bone_sum / bone_count; the rest length where none was learnt); target_3d (R, J,
+    3) the filtered 3D where finite (else 0) with weight_3d (R, J) 1 there; target_2d (R, J,
+    2) the filtered 2D where finite with weight_2d (R, J) = joint_weights_2d × confidence
+    clipped to [0, 1] (0 where the 2D or the confidence is not finite)."""
+    r, nj = rows.shape[0], conf.shape[1]
+    offsets = np.empty((r, nj, 3))
+    t3 = np.zeros((r, nj, 3))
+    w3 = np.zeros((r, nj))
+    t2 = np.zeros((r, nj, 2))
+    w2 = np.zeros((r, nj))
+    for u in range(r):
+        k = rows[u]
+        for j in range(nj):
+            n = bone_count[k, j]
+            length = bone_sum[k, j] / max(n, 1.0) if n > 0 else rest_lengths[j]
+            for a in range(3):
+                offsets[u, j, a] = rest_unit[j, a] * length
+            x0, x1, x2 = in_3d[k, j, 0], in_3d[k, j, 1], in_3d[k, j, 2]
+            if finite_3d[k, j] and math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2):
+                t3[u, j, 0], t3[u, j, 1], t3[u, j, 2] = x0, x1, x2
+                w3[u, j] = 1.0
+            y0, y1, c = in_2d[k, j, 0], in_2d[k, j, 1], conf[k, j]
+            if math.isfinite(y0) and math.isfinite(y1) and math.isfinite(c):
+                t2[u, j, 0], t2[u, j, 1] = y0, y1
+                w2[u, j] = min(max(c, 0.0), 1.0) * joint_weights_2d[j]
+    return offsets, t3, w3, t2, w2
+
+
+@nb.njit(cache=True, nogil=True)
+def posed(
+    theta: np.ndarray, offsets: np.ndarray, scale: np.ndarray, camera: np.ndarray,
+    parents: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray, rotation: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The fitted people's output (``Tracker._people``): joint positions (P, J, 3) camera
+    frame (root translation + scale × the posed skeleton, as ``forward_kinematics``), their
+    parent-relative quaternions (P, J, 4) (``zxy_quaternions``) and their projections (P, J,
+    2) px (``Camera.project``, z ≥ 1 mm; camera fx, fy, cx, cy)."""
+    p, nj = offsets.shape[0], offsets.shape[1]
+    positions = np.empty((p, nj, 3))
+    quats = np.empty((p, nj, 4))
+    px = np.empty((p, nj, 2))
+    local = np.empty((nj, 3, 3))
+    world = np.empty((nj, 3, 3))
+    rel = np.empty((nj, 3))
+    axes = np.empty((nj, 3, 3))
+    for i in range(p):
+        angles = _angles_one(theta[i], dof_joint, dof_axis, rotation, nj)
+        _fk_one(angles, offsets[i], parents, local, world, rel, axes)
+        quats[i] = zxy_quaternions(angles)
+        for j in range(nj):
+            for a in range(3):
+                positions[i, j, a] = theta[i, a] + scale[i] * rel[j, a]
+            z = max(positions[i, j, 2], 1e-3)
+            px[i, j, 0] = camera[0] * positions[i, j, 0] / z + camera[2]
+            px[i, j, 1] = camera[1] * positions[i, j, 1] / z + camera[3]
+    return positions, quats, px

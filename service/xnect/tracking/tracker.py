@@ -25,7 +25,15 @@ from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 from xnect.tracking import kernels, roots
 from xnect.tracking.camera import Camera, GroundPlane
-from xnect.tracking.fitting import FitProblem, FitWeights, fit, initialise, warm_start
+from xnect.tracking.fitting import (
+    JOINT_WEIGHTS_2D,
+    FitProblem,
+    FitWeights,
+    fit,
+    initialise,
+    posed,
+    warm_start,
+)
 from xnect.tracking.floor import (
     FOOT_HEIGHTS,
     FOOT_JOINTS,
@@ -58,6 +66,7 @@ from xnect.tracking.roots import RootFilterOptions
 TENTATIVE, ACTIVE, LOST = 0, 1, 2  # track states
 _PARENT_ARR = np.array(PARENTS)
 _REST_LENGTHS = rest_lengths()
+_REST_UNIT = bone_offsets(np.ones((1, NUM_JOINTS)))[0]  # (J, 3) the rest bones' directions
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
 _ROOT_TRACKED, _ROOT_UNCERTAIN = 2, 1
 
@@ -553,22 +562,23 @@ class Tracker:
             tk.restart_placement(rows)
 
     def _problem(self, rows: np.ndarray, with_prev: bool) -> FitProblem:
+        """The fit's problem for the tracks at rows (as ``FitProblem.new`` builds it from
+        their learnt bones and filtered input, in one compiled pass); with_prev: with their
+        last two poses for the temporal terms."""
         tk = self._tracks
-        prev = prev2 = has_prev2 = None
+        offsets, t3, w3, t2, w2 = kernels.track_problem(
+            rows, tk.bone_sum, tk.bone_count, _REST_LENGTHS, _REST_UNIT, tk.finite_3d, tk.in_3d,
+            tk.in_2d, tk.conf, JOINT_WEIGHTS_2D,
+        )  # fmt: skip
+        p = len(rows)
         if with_prev:
-            prev = tk.theta[rows]
-            has_prev2 = tk.has_prev[rows]
+            prev, has_prev, has_prev2 = tk.theta[rows], np.ones(p, bool), tk.has_prev[rows]
             prev2 = np.where(has_prev2[:, None], tk.theta_prev[rows], prev)
-        return FitProblem.new(
-            offsets=bone_offsets(tk.lengths(rows)),
-            target_3d=np.where(tk.finite_3d[rows][..., None], tk.in_3d[rows], np.nan),
-            target_2d=tk.in_2d[rows],
-            confidence=tk.conf[rows],
-            scale=tk.scale[rows],
-            theta_prev=prev,
-            theta_prev2=prev2,
-            has_prev2=has_prev2,
-        )
+        else:
+            prev = prev2 = np.zeros((p, NUM_DOFS))
+            has_prev = has_prev2 = np.zeros(p, bool)
+        return FitProblem(offsets, tk.scale[rows], t3, w3, t2, w2, prev, prev2, has_prev,
+                          has_prev2)  # fmt: skip
 
     def _fit(self, seen: np.ndarray) -> None:
         """One batched skeleton fit of the seen tracks that have a pose; the two-step
@@ -613,11 +623,9 @@ class Tracker:
         theta = tk.theta[rows]
         offsets = bone_offsets(tk.lengths(rows))
         scale = tk.scale[rows]
-        pose = forward_kinematics(theta, offsets, scale)
-        quats = pose.quaternions()
-        px = self.camera.project(pose.positions)
+        positions, quats, px = posed(theta, offsets, scale, self.camera)
         conf = tk.conf[rows]
-        placed = self._place(rows, pose.positions, conf, t_us)
+        placed = self._place(rows, positions, conf, t_us)
         # The root's world rotation: the camera-to-world rotation after the camera-relative root.
         world_q = canonical_quaternions(quaternion_product(placed.plane.world_quaternion[None],
                                                            quats[:, 0]))  # fmt: skip
