@@ -8,7 +8,7 @@ import pytest
 from xnect.tracking import kernels
 from xnect.tracking.camera import GroundPlane
 from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, FloorEstimator, FloorOptions
-from xnect.tracking.identity import TORSO_JOINTS
+from xnect.tracking.identity import TORSO_JOINTS, _smoothing_band, _smoothing_matrix
 
 J = 28
 
@@ -85,11 +85,12 @@ def test_histogram_smoothing_matches_numpy() -> None:
     rng = np.random.default_rng(3)
     counts = rng.poisson(0.5, (4, 30, 30)).astype(np.float64)
     counts[2] = 0.0  # an empty box stays empty
-    kh, ks = rng.random((30, 30)), rng.random((30, 30))
+    kh, ks = _smoothing_matrix(30, 1.0), _smoothing_matrix(30, 2.5)
     h = kh[None] @ counts @ ks.T[None]
     total = h.reshape(4, -1).sum(axis=1)
     want = (h / np.where(total > 0, total, 1.0)[:, None, None]).astype(np.float32)
-    np.testing.assert_allclose(kernels.smooth_normalise(counts, kh, ks), want, rtol=1e-6)
+    got = kernels.smooth_normalise(counts, *_smoothing_band(30, 1.0), *_smoothing_band(30, 2.5))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
 
 
 def test_planted_feet_and_placement_frames_match_numpy() -> None:

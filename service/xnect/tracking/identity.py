@@ -77,6 +77,19 @@ def _smoothing_matrix(n: int, sigma: float) -> np.ndarray:
     return k
 
 
+@functools.lru_cache(maxsize=8)
+def _smoothing_band(n: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_smoothing_matrix`` (the identity for sigma 0) by its non-zero entries: per row the
+    columns (n, T) and weights (n, T), padded with weight 0."""
+    k = _smoothing_matrix(n, sigma) if sigma > 0 else np.eye(n)
+    width = int((k != 0).sum(axis=1).max())
+    cols, taps = np.zeros((n, width), np.int64), np.zeros((n, width))
+    for i in range(n):
+        nz = np.flatnonzero(k[i])
+        cols[i, : len(nz)], taps[i, : len(nz)] = nz, k[i, nz]
+    return cols, taps
+
+
 def appearance_histograms(
     frame_bgr: np.ndarray, boxes: np.ndarray, smooth_bins: float = 1.0, max_pixels: int = 2500
 ) -> np.ndarray:
@@ -96,11 +109,8 @@ def appearance_histograms(
     b = np.where(((bw < 2) | (bh < 2))[:, None], 0, b)  # too small: no pixels, no appearance
     steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / max_pixels))).astype(np.int64)
     h = kernels.hs_counts(frame_bgr, b, steps, nh, ns, kernels.SDIV, kernels.HDIV)
-    if smooth_bins > 0:
-        kh, ks = _smoothing_matrix(nh, smooth_bins), _smoothing_matrix(ns, smooth_bins)
-    else:
-        kh, ks = np.eye(nh), np.eye(ns)
-    return kernels.smooth_normalise(h, kh, ks)
+    return kernels.smooth_normalise(h, *_smoothing_band(nh, smooth_bins),
+                                    *_smoothing_band(ns, smooth_bins))  # fmt: skip
 
 
 def appearance_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

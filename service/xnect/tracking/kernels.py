@@ -1025,26 +1025,31 @@ def covered_share(torsos: np.ndarray, bodies: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True, nogil=True)
-def smooth_normalise(counts: np.ndarray, kh: np.ndarray, ks: np.ndarray) -> np.ndarray:
-    """Histograms (P, A, B) smoothed along both axes (kh (A, A) @ h @ ks (B, B)ᵀ) and
-    normalised to sum 1 (an empty one stays 0), as float32."""
+def smooth_normalise(
+    counts: np.ndarray, rows_h: np.ndarray, taps_h: np.ndarray, rows_s: np.ndarray,
+    taps_s: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """Histograms (P, A, B) smoothed along both axes and normalised to sum 1 (an empty one
+    stays 0), as float32. The smoothing along an axis of n bins is a banded (n, n) matrix
+    given by its non-zero entries: row i's columns rows_*[i] (n, T) and weights taps_*[i]
+    (n, T) (padded with weight 0)."""
     p, na, nb_ = counts.shape
     out = np.zeros((p, na, nb_), np.float32)
     tmp = np.empty((na, nb_))
+    sm = np.empty((na, nb_))
     for i in range(p):
         for a in range(na):
             for b in range(nb_):
                 s = 0.0
-                for q in range(nb_):
-                    s += counts[i, a, q] * ks[b, q]
+                for t in range(rows_s.shape[1]):
+                    s += counts[i, a, rows_s[b, t]] * taps_s[b, t]
                 tmp[a, b] = s
         total = 0.0
-        sm = np.empty((na, nb_))
         for a in range(na):
             for b in range(nb_):
                 s = 0.0
-                for q in range(na):
-                    s += kh[a, q] * tmp[q, b]
+                for t in range(rows_h.shape[1]):
+                    s += taps_h[a, t] * tmp[rows_h[a, t], b]
                 sm[a, b] = s
                 total += s
         if total > 0:
