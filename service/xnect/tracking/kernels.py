@@ -1037,8 +1037,17 @@ def smooth_normalise(
     out = np.zeros((p, na, nb_), np.float32)
     tmp = np.empty((na, nb_))
     sm = np.empty((na, nb_))
+    filled = np.empty(na, np.bool_)  # rows of the counts with any pixel (most are empty)
     for i in range(p):
         for a in range(na):
+            filled[a] = False
+            for b in range(nb_):
+                if counts[i, a, b] != 0.0:
+                    filled[a] = True
+                    break
+            if not filled[a]:
+                tmp[a] = 0.0
+                continue
             for b in range(nb_):
                 s = 0.0
                 for t in range(rows_s.shape[1]):
@@ -1046,6 +1055,12 @@ def smooth_normalise(
                 tmp[a, b] = s
         total = 0.0
         for a in range(na):
+            near = False
+            for t in range(rows_h.shape[1]):
+                near |= filled[rows_h[a, t]] and taps_h[a, t] != 0.0
+            if not near:
+                sm[a] = 0.0
+                continue
             for b in range(nb_):
                 s = 0.0
                 for t in range(rows_h.shape[1]):
