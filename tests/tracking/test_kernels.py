@@ -9,6 +9,7 @@ from xnect.tracking import kernels
 from xnect.tracking.camera import GroundPlane
 from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, FloorEstimator, FloorOptions
 from xnect.tracking.identity import TORSO_JOINTS, _smoothing_band, _smoothing_matrix
+from xnect.tracking.kinematics import canonical_quaternions, quaternion_product
 
 J = 28
 
@@ -103,11 +104,17 @@ def test_planted_feet_and_placement_frames_match_numpy() -> None:
     np.testing.assert_allclose(h, above.min(axis=1), atol=1e-12)
     size, x, height = rng.uniform(0.8, 1.2, 6), rng.normal(0, 2, (6, 4)), rng.normal(0, 1, 6)
     rot = plane.world_rotation
-    world, camera = kernels.floor_frames(pos, size, x, height, rot, plane.camera_height)
+    root_q = rng.normal(0, 1, (6, 4))
+    root_q /= np.linalg.norm(root_q, axis=1, keepdims=True)
+    world, camera, world_q = kernels.floor_frames(pos, size, x, height, rot,
+                                                  plane.camera_height, plane.world_quaternion,
+                                                  root_q)  # fmt: skip
     root = np.stack([x[:, 0], height, x[:, 1]], axis=1)
     want = root[:, None] + ((pos - pos[:, :1]) * size[:, None, None]) @ rot.T
     np.testing.assert_allclose(world, want, atol=1e-12)
     np.testing.assert_allclose(camera, (want - plane.camera_position) @ rot, atol=1e-12)
+    want_q = canonical_quaternions(quaternion_product(plane.world_quaternion[None], root_q))
+    np.testing.assert_allclose(world_q, want_q, atol=1e-12)
 
 
 @pytest.mark.parametrize("use_plane", [True, False])

@@ -928,14 +928,18 @@ def floor_roots(
 @nb.njit(cache=True, nogil=True)
 def floor_frames(
     positions: np.ndarray, size: np.ndarray, x: np.ndarray, height: np.ndarray,
-    rot: np.ndarray, camera_height: float,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    rot: np.ndarray, camera_height: float, world_q: np.ndarray, root_q: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The placed people (P, J, 3) in the world frame and the camera frame: each person's
     root-relative skeleton (positions, camera frame) × size (P,), turned into the world (rot
-    (3, 3)), at the filtered floor position x[:, :2] (P, 4) and root height (P,)."""
+    (3, 3), as the quaternion world_q (4,) x, y, z, w), at the filtered floor position
+    x[:, :2] (P, 4) and root height (P,); and the roots' world rotations (P, 4), world_q ⊗
+    root_q (the camera-relative root rotations (P, 4)), with w ≥ 0."""
     p, nj = positions.shape[0], positions.shape[1]
     world = np.empty((p, nj, 3))
     camera = np.empty((p, nj, 3))
+    quat = np.empty((p, 4))
+    ax, ay, az, aw = world_q[0], world_q[1], world_q[2], world_q[3]
     for i in range(p):
         root = (x[i, 0], height[i], x[i, 1])
         for j in range(nj):
@@ -947,7 +951,14 @@ def floor_frames(
             w0, w1, w2 = world[i, j, 0], world[i, j, 1] - camera_height, world[i, j, 2]
             for a in range(3):
                 camera[i, j, a] = w0 * rot[0, a] + w1 * rot[1, a] + w2 * rot[2, a]
-    return world, camera
+        bx, by, bz, bw = root_q[i, 0], root_q[i, 1], root_q[i, 2], root_q[i, 3]
+        q0 = aw * bx + ax * bw + ay * bz - az * by
+        q1 = aw * by - ax * bz + ay * bw + az * bx
+        q2 = aw * bz + ax * by - ay * bx + az * bw
+        q3 = aw * bw - ax * bx - ay * by - az * bz
+        sign = -1.0 if q3 < 0 else 1.0
+        quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3] = sign * q0, sign * q1, sign * q2, sign * q3
+    return world, camera, quat
 
 
 # --------------------------------------------------------------------------- detections
@@ -1180,6 +1191,15 @@ def warm_start(
     return out
 
 
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _dot(x: np.ndarray, y: np.ndarray) -> float:
+    """Σ x·y of two (K,) vectors (reassociated: vectorised)."""
+    s = 0.0
+    for q in range(x.shape[0]):
+        s += x[q] * y[q]
+    return s
+
+
 @nb.njit(cache=True, nogil=True)
 def match_cost(
     hists: np.ndarray, j2d: np.ndarray, conf: np.ndarray, j3d: np.ndarray,
@@ -1204,15 +1224,12 @@ def match_cost(
             predicted[b, j, 1] = raw_2d[b, j, 1] + velocity[b, 1] * dt[b]
     d2, d3 = pose_distances(j2d, conf, predicted, track_conf, box_h, j3d, raw_3d,
                             min_confidence, big)  # fmt: skip
+    ta, tb = sa.sum(axis=1), sb.sum(axis=1)  # 0: an empty histogram
     cost = np.empty((n, m))
     for a in range(n):
         for b in range(m):
-            bc, ta, tb = 0.0, 0.0, 0.0
-            for q in range(k):
-                bc += sa[a, q] * sb[b, q]
-                ta += sa[a, q]
-                tb += sb[b, q]
-            app = 1.0 if ta == 0 or tb == 0 else math.sqrt(min(max(1.0 - bc, 0.0), 1.0))
+            bc = _dot(sa[a], sb[b])
+            app = 1.0 if ta[a] == 0 or tb[b] == 0 else math.sqrt(min(max(1.0 - bc, 0.0), 1.0))
             c = w_app * app + w_2d * d2[a, b] + w_3d * d3[a, b]
             cost[a, b] = np.inf if d2[a, b] > gate_2d or c > max_cost else c
     return cost

@@ -54,10 +54,8 @@ from xnect.tracking.identity import (
 from xnect.tracking.kinematics import (
     NUM_DOFS,
     bone_offsets,
-    canonical_quaternions,
     clip_to_limits,
     forward_kinematics,
-    quaternion_product,
     rest_lengths,
 )
 from xnect.tracking.one_euro import OneEuroBank, OneEuroParams
@@ -625,10 +623,7 @@ class Tracker:
         scale = tk.scale[rows]
         positions, quats, px = posed(theta, offsets, scale, self.camera)
         conf = tk.conf[rows]
-        placed = self._place(rows, positions, conf, t_us)
-        # The root's world rotation: the camera-to-world rotation after the camera-relative root.
-        world_q = canonical_quaternions(quaternion_product(placed.plane.world_quaternion[None],
-                                                           quats[:, 0]))  # fmt: skip
+        placed = self._place(rows, positions, quats[:, 0], conf, t_us)
         state = np.where(
             conf >= opt.tracked_confidence,
             2,
@@ -652,7 +647,7 @@ class Tracker:
                 detection=int(tk.detection[r]),
                 world_joints=placed.world[i],
                 world_root_position=placed.world[i, 0].copy(),
-                world_root_rotation=world_q[i],
+                world_root_rotation=placed.world_rotation[i],
                 root_state=int(placed.root_state[i]),
                 root_sd=float(placed.root_sd[i]),
             )
@@ -660,10 +655,16 @@ class Tracker:
         ]
 
     def _place(
-        self, rows: np.ndarray, positions: np.ndarray, conf: np.ndarray, t_us: int
+        self,
+        rows: np.ndarray,
+        positions: np.ndarray,
+        root_rotations: np.ndarray,
+        conf: np.ndarray,
+        t_us: int,
     ) -> _Placed:
         """Place the fitted people (the tracks at rows; positions (P, J, 3), camera frame,
-        from the reprojection fit; conf (P, J) their joints' confidence this frame) on the
+        from the reprojection fit, with their roots' rotations (P, 4) quaternions x, y, z, w;
+        conf (P, J) their joints' confidence this frame) on the
         floor: feed the floor estimate with their planted feet, take each person's distance
         from its planted foot where the floor is known (``kernels.feet_distances``), filter
         the root on the floor (``kernels.floor_roots``), and express everything in both
@@ -707,21 +708,27 @@ class Tracker:
             height = tk.f_height.step(rows, root_w[:, 1:2], t_us * 1e-6)[:, 0]
         else:
             height = root_w[:, 1]
-        world, camera = kernels.floor_frames(positions, size, x, height, rot,
-                                             plane.camera_height)  # fmt: skip
+        # The roots' world rotation: the camera-to-world rotation after the camera-relative
+        # root.
+        world, camera, world_q = kernels.floor_frames(
+            positions, size, x, height, rot, plane.camera_height, plane.world_quaternion,
+            root_rotations,
+        )  # fmt: skip
         sd = roots.position_sd(cov)
         state = np.where((sd > ro.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
-        return _Placed(plane, camera, world, size, state, sd)
+        return _Placed(plane, camera, world, world_q, size, state, sd)
 
 
 @dataclass(frozen=True)
 class _Placed:
-    """Placement of P people: plane (the floor used); camera / world (P, J, 3) metres; size
-    (P,) factor on the fitted size; root_state (P,) int; root_sd (P,) metres."""
+    """Placement of P people: plane (the floor used); camera / world (P, J, 3) metres;
+    world_rotation (P, 4) the roots' world rotations (quaternions x, y, z, w); size (P,)
+    factor on the fitted size; root_state (P,) int; root_sd (P,) metres."""
 
     plane: GroundPlane
     camera: np.ndarray
     world: np.ndarray
+    world_rotation: np.ndarray
     size: np.ndarray
     root_state: np.ndarray
     root_sd: np.ndarray
