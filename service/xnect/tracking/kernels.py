@@ -1,10 +1,12 @@
-"""Compiled inner loops of Stage III (numba, cached on disk): forward kinematics and the
-normal equations of the fitting energy's 3D and 2D terms, one loop over people and joints.
+"""Compiled per-frame steps of Stage III (numba, cached on disk): forward kinematics and
+the fitting energy's normal equations, and the identity, placement and bookkeeping steps
+between them, each one loop over people and joints.
 
 They replace numpy expressions whose cost on 1–10 people was the interpreter's, not the
 arithmetic's (about a hundred small array operations per evaluation). The maths is the one
-``kinematics.forward_kinematics`` and ``fitting._evaluate`` document; those functions are the
-only callers, and their tests check these kernels against finite differences and known poses.
+the calling modules document (``kinematics``, ``fitting``, ``identity``, ``floor``,
+``roots``, ``one_euro``, ``tracker``); ``tests/tracking/test_kernels.py`` checks each step
+against the numpy it replaced, the callers' tests against finite differences and known poses.
 """
 
 from __future__ import annotations
