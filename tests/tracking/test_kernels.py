@@ -277,3 +277,17 @@ def test_track_problem_and_posed_match_their_numpy() -> None:
     np.testing.assert_allclose(pos, pose.positions, atol=1e-12)
     np.testing.assert_allclose(quats, pose.quaternions(), atol=1e-12)
     np.testing.assert_allclose(px, cam.project(pose.positions), atol=1e-9)
+
+
+def test_sample_grids_match_numpy() -> None:
+    rng = np.random.default_rng(11)
+    b = rng.integers(-50, 700, (30, 4))
+    b[:, 2:] = b[:, :2] + rng.integers(-3, 300, (30, 2))  # some empty, some 1 px, some large
+    got_b, got_steps = kernels.sample_grids(b, 640, 480, 2500)
+    c = np.clip(b, 0, [640, 480] * 2)
+    bw, bh = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
+    want_b = np.where(((bw < 2) | (bh < 2))[:, None], 0, c)
+    want_steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / 2500))).astype(np.int64)
+    assert (want_b.sum(axis=1) == 0).any() and (want_steps > 1).any()
+    np.testing.assert_array_equal(got_b, want_b)
+    np.testing.assert_array_equal(got_steps, want_steps)

@@ -99,15 +99,11 @@ def appearance_histograms(
     histogram (a Parzen estimate: small torsos have few pixels per bin; 0 disables).
     max_pixels: larger boxes are subsampled on a regular grid to about this many pixels.
 
-    The counts come from one compiled pass over every box (``kernels.hs_counts``: hue and
-    saturation exactly as OpenCV's)."""
-    p = boxes.shape[0]
+    The counts come from one compiled pass over every box (``kernels.sample_grids``, then
+    ``kernels.hs_counts``: hue and saturation exactly as OpenCV's)."""
     nh, ns = HIST_BINS
-    b = np.asarray(boxes, np.int64).reshape(p, 4)
-    b = np.clip(b, 0, [frame_bgr.shape[1], frame_bgr.shape[0]] * 2)  # inside the frame
-    bw, bh = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
-    b = np.where(((bw < 2) | (bh < 2))[:, None], 0, b)  # too small: no pixels, no appearance
-    steps = np.maximum(1, np.ceil(np.sqrt(np.maximum(bw * bh, 0) / max_pixels))).astype(np.int64)
+    b, steps = kernels.sample_grids(np.asarray(boxes, np.int64).reshape(-1, 4),
+                                    frame_bgr.shape[1], frame_bgr.shape[0], max_pixels)  # fmt: skip
     h = kernels.hs_counts(frame_bgr, b, steps, nh, ns, kernels.SDIV, kernels.HDIV)
     return kernels.smooth_normalise(h, *_smoothing_band(nh, smooth_bins),
                                     *_smoothing_band(ns, smooth_bins))  # fmt: skip

@@ -468,6 +468,26 @@ SDIV, HDIV = _hsv_tables()
 
 
 @nb.njit(cache=True, nogil=True)
+def sample_grids(
+    boxes: np.ndarray, width: int, height: int, max_pixels: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (P, 4) int x0, y0, x1, y1 clipped to a width × height frame (one under 2 px
+    wide or tall: all 0, no pixels), and the step (P,) of the regular grid that samples each
+    to about max_pixels pixels (1: every pixel), for ``hs_counts``."""
+    p = boxes.shape[0]
+    out = np.zeros((p, 4), np.int64)
+    steps = np.ones(p, np.int64)
+    for i in range(p):
+        x0, x1 = min(max(boxes[i, 0], 0), width), min(max(boxes[i, 2], 0), width)
+        y0, y1 = min(max(boxes[i, 1], 0), height), min(max(boxes[i, 3], 0), height)
+        bw, bh = x1 - x0, y1 - y0
+        if bw >= 2 and bh >= 2:
+            out[i, 0], out[i, 1], out[i, 2], out[i, 3] = x0, y0, x1, y1
+        steps[i] = max(1, math.ceil(math.sqrt(max(bw * bh, 0) / max_pixels)))
+    return out, steps
+
+
+@nb.njit(cache=True, nogil=True)
 def hs_counts(
     frame: np.ndarray,
     boxes: np.ndarray,
