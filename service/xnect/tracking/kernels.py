@@ -1333,3 +1333,59 @@ def posed(
             px[i, j, 0] = camera[0] * positions[i, j, 0] / z + camera[2]
             px[i, j, 1] = camera[1] * positions[i, j, 1] / z + camera[3]
     return positions, quats, px
+
+
+@nb.njit(cache=True, nogil=True)
+def place_tracks(
+    rows: np.ndarray, positions: np.ndarray, feet: np.ndarray, foot_joints: np.ndarray,
+    foot_heights: np.ndarray, use_plane: bool, up: np.ndarray, camera_height: float,
+    rot: np.ndarray, fx: float, fy: float, box: np.ndarray, has_size: np.ndarray,
+    log_size: np.ndarray, size_var: np.ndarray, has_root: np.ndarray, root_x: np.ndarray,
+    root_cov: np.ndarray, root_us: np.ndarray, root_outliers: np.ndarray, t_us: int,
+    on_floor: bool, size_sigma: float, size_drift: float, foot_sigma_px: float,
+    foot_sigma_rel: float, contact_sigma: float, accel_sigma: float, gate: float,
+    max_outliers: int, manoeuvre_s: float, initial_speed_sigma: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """``Tracker._place`` for the tracks at rows (P,), in place on their fields of the track
+    table (``tracker._FIELDS``: the learnt size, the root filter): each one's distance from
+    its planted foot (``feet_distances``; its box height sets the foot's pixel noise, a
+    track without a size starts from 0 ± size_sigma, every frame adds size_drift), then the
+    root's floor measurement and filter step (``floor_roots``; a track without a filter
+    state, or every track when not on_floor, starts at its measurement). Returns per person
+    the size factor (P,), the world root before the filter (P, 3), the filtered states
+    (P, 4), covariances (P, 4, 4) and which measurements were skipped (P,) bool."""
+    p = rows.shape[0]
+    box_h = np.empty(p)
+    foot_px = np.empty(p)
+    ls = np.empty(p)
+    vs = np.empty(p)
+    x = np.empty((p, 4))
+    cov = np.empty((p, 4, 4))
+    dt = np.empty(p)
+    skipped = np.empty(p, np.int64)
+    fresh = np.empty(p, np.bool_)
+    for u in range(p):
+        k = rows[u]
+        box_h[u] = max(box[k, 3] - box[k, 1], 1.0)
+        foot_px[u] = foot_sigma_px + foot_sigma_rel * box_h[u]
+        ls[u] = log_size[k] if has_size[k] else 0.0
+        vs[u] = (size_var[k] if has_size[k] else size_sigma**2) + size_drift**2
+        x[u], cov[u] = root_x[k], root_cov[k]
+        dt[u] = (t_us - root_us[k]) * 1e-6
+        skipped[u] = root_outliers[k]
+        fresh[u] = not has_root[k] or not on_floor
+    log_d, sd_log, ls, vs = feet_distances(positions, feet, foot_joints, foot_heights,
+                                           use_plane, up, camera_height, box_h, foot_px, ls,
+                                           vs, fy, contact_sigma)  # fmt: skip
+    root_w, x, cov, outlier = floor_roots(positions, log_d, sd_log, foot_px, fx, rot,
+                                          camera_height, x, cov, dt, skipped, fresh,
+                                          accel_sigma, gate, max_outliers, manoeuvre_s,
+                                          initial_speed_sigma)  # fmt: skip
+    size = np.empty(p)
+    for u in range(p):
+        k = rows[u]
+        log_size[k], size_var[k], has_size[k] = ls[u], vs[u], True
+        size[u] = math.exp(ls[u])
+        root_x[k], root_cov[k], root_us[k], has_root[k] = x[u], cov[u], t_us, True
+        root_outliers[k] = root_outliers[k] + 1 if outlier[u] else 0
+    return size, root_w, x, cov, outlier

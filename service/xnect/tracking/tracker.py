@@ -666,11 +666,10 @@ class Tracker:
         from the reprojection fit, with their roots' rotations (P, 4) quaternions x, y, z, w;
         conf (P, J) their joints' confidence this frame) on the
         floor: feed the floor estimate with their planted feet, take each person's distance
-        from its planted foot where the floor is known (``kernels.feet_distances``), filter
-        the root on the floor (``kernels.floor_roots``), and express everything in both
-        frames (``kernels.floor_frames``)."""
+        from its planted foot where the floor is known and filter the root on the floor
+        (``kernels.place_tracks``), and express everything in both frames
+        (``kernels.floor_frames``)."""
         opt, tk = self.options, self._tracks
-        box_h = np.maximum(tk.box[rows, 3] - tk.box[rows, 1], 1.0)
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
         seen = np.flatnonzero(conf[:, _ANKLES].min(axis=1) >= opt.tracked_confidence)
         before = self._floor.floor.plane
@@ -680,30 +679,19 @@ class Tracker:
         plane = self._floor.floor.plane
         if plane is not before:  # refitted this frame: the planted feet over the new plane
             feet, _ = planted_feet(positions, plane)
-        has = tk.has_size[rows]
-        log_size = np.where(has, tk.log_size[rows], 0.0)
-        var_size = np.where(has, tk.size_var[rows], opt.size_sigma**2) + opt.size_drift**2
-        use_floor = opt.place_on_floor and self._floor.found
-        foot_px = opt.foot_sigma_px + opt.foot_sigma_rel * box_h
-        log_distance, sd_log, log_size, var_size = kernels.feet_distances(
-            positions, feet, FOOT_JOINTS, FOOT_HEIGHTS, use_floor, plane.up, plane.camera_height,
-            box_h, foot_px, log_size, var_size, self.camera.fy, opt.contact_sigma,
-        )  # fmt: skip
-        tk.log_size[rows], tk.size_var[rows], tk.has_size[rows] = log_size, var_size, True
-        size = np.exp(log_size)
-        # The root on the floor, filtered (``roots.py``); new (or re-initialised) tracks, and
-        # every track without floor placement, start at their measurement.
+        # Distance from the feet (where the floor is found), the learnt size, and the root
+        # filtered on the floor (``roots.py``; new or re-initialised tracks, and every track
+        # without floor placement, start at their measurement): in place on the tracks.
         rot, ro = plane.world_rotation, opt.roots
-        fresh = ~tk.has_root[rows] | (not opt.place_on_floor)
-        root_w, x, cov, outlier = kernels.floor_roots(
-            positions, log_distance, sd_log, foot_px, self.camera.fx, rot, plane.camera_height,
-            tk.root_x[rows], tk.root_cov[rows], (t_us - tk.root_us[rows]) * 1e-6,
-            tk.root_outliers[rows], fresh, ro.accel_sigma, ro.gate, ro.max_outliers,
+        size, root_w, x, cov, outlier = kernels.place_tracks(
+            rows, positions, feet, FOOT_JOINTS, FOOT_HEIGHTS,
+            opt.place_on_floor and self._floor.found, plane.up, plane.camera_height, rot,
+            self.camera.fx, self.camera.fy, tk.box, tk.has_size, tk.log_size, tk.size_var,
+            tk.has_root, tk.root_x, tk.root_cov, tk.root_us, tk.root_outliers, t_us,
+            opt.place_on_floor, opt.size_sigma, opt.size_drift, opt.foot_sigma_px,
+            opt.foot_sigma_rel, opt.contact_sigma, ro.accel_sigma, ro.gate, ro.max_outliers,
             ro.manoeuvre_s, ro.initial_speed_sigma,
         )  # fmt: skip
-        tk.root_x[rows], tk.root_cov[rows], tk.root_us[rows] = x, cov, t_us
-        tk.has_root[rows] = True
-        tk.root_outliers[rows] = np.where(outlier, tk.root_outliers[rows] + 1, 0)
         if opt.place_on_floor:
             height = tk.f_height.step(rows, root_w[:, 1:2], t_us * 1e-6)[:, 0]
         else:
