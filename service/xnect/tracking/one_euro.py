@@ -86,6 +86,8 @@ class OneEuroBank:
                 f"got {x.shape}"
             )
         n, p = len(rows), self.params
+        # The state arrays are always C-contiguous (made by zeros, concatenate and boolean
+        # indexing), so their (N, K) reshapes are views the kernel updates in place.
         out = kernels.one_euro_rows(
             rows, x.reshape(n, -1), float(t), self.x.reshape(len(self), -1),
             self.dx.reshape(len(self), -1), self.t, self.dt, self.started, p.min_cutoff, p.beta,
