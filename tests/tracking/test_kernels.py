@@ -291,3 +291,26 @@ def test_sample_grids_match_numpy() -> None:
     assert (want_b.sum(axis=1) == 0).any() and (want_steps > 1).any()
     np.testing.assert_array_equal(got_b, want_b)
     np.testing.assert_array_equal(got_steps, want_steps)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 4), (3, 1), (4, 4), (3, 6)])
+def test_assign_matches_its_numpy(shape: tuple[int, int]) -> None:
+    from scipy.optimize import linear_sum_assignment
+    from xnect.tracking.identity import assign
+
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        cost = rng.random(shape)
+        cost[rng.random(shape) < 0.3] = np.inf
+        n, m = shape
+        if n == 1 or m == 1:
+            k = int(np.argmin(cost))
+            rows, cols = np.array([k // m]), np.array([k % m])
+        else:
+            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6))
+        keep = np.isfinite(cost[rows, cols])
+        want = np.stack([rows[keep], cols[keep]], axis=1)
+        matches, free_rows, free_cols = assign(cost)
+        np.testing.assert_array_equal(matches, want)
+        np.testing.assert_array_equal(free_rows, np.setdiff1d(np.arange(n), want[:, 0]))
+        np.testing.assert_array_equal(free_cols, np.setdiff1d(np.arange(m), want[:, 1]))

@@ -169,15 +169,9 @@ def assign(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rows, unmatched cols), minimising the total cost of the allowed pairs (Hungarian)."""
     n, m = cost.shape
     if n == 0 or m == 0:
-        return np.zeros((0, 2), int), np.arange(n), np.arange(m)
+        return np.zeros((0, 2), np.int64), np.arange(n), np.arange(m)
+    none = np.zeros(0, np.int64)
     if n == 1 or m == 1:  # one row or column: the assignment is its cheapest entry
-        k = int(np.argmin(cost))
-        rows, cols = np.array([k // m]), np.array([k % m])
-    else:
-        rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, _BIG))
-    keep = np.isfinite(cost[rows, cols])
-    matches = np.stack([rows[keep], cols[keep]], axis=1)
-    free_rows, free_cols = np.ones(n, bool), np.ones(m, bool)
-    free_rows[matches[:, 0]] = False
-    free_cols[matches[:, 1]] = False
-    return matches, np.flatnonzero(free_rows), np.flatnonzero(free_cols)
+        return kernels.assignment(cost, none, none)
+    rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, _BIG))
+    return kernels.assignment(cost, rows.astype(np.int64), cols.astype(np.int64))

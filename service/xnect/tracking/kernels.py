@@ -1389,3 +1389,29 @@ def place_tracks(
         root_x[k], root_cov[k], root_us[k], has_root[k] = x[u], cov[u], t_us, True
         root_outliers[k] = root_outliers[k] + 1 if outlier[u] else 0
     return size, root_w, x, cov, outlier
+
+
+@nb.njit(cache=True, nogil=True)
+def assignment(
+    cost: np.ndarray, rows: np.ndarray, cols: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``identity.assign`` after the optimal pairs (rows, cols) of cost (N, M) (+inf:
+    forbidden) are known; with no pairs given and one row or one column, the pair is its
+    cheapest entry. Returns the allowed pairs (K, 2) [row, col] and the unmatched rows and
+    columns."""
+    n, m = cost.shape
+    if rows.shape[0] == 0 and (n == 1 or m == 1) and n * m > 0:
+        k = np.argmin(cost.ravel())
+        rows, cols = np.array([k // m]), np.array([k % m])
+    keep = np.zeros(rows.shape[0], np.bool_)
+    for i in range(rows.shape[0]):
+        keep[i] = math.isfinite(cost[rows[i], cols[i]])
+    matches = np.empty((keep.sum(), 2), np.int64)
+    free_rows, free_cols = np.ones(n, np.bool_), np.ones(m, np.bool_)
+    q = 0
+    for i in range(rows.shape[0]):
+        if keep[i]:
+            matches[q, 0], matches[q, 1] = rows[i], cols[i]
+            free_rows[rows[i]] = free_cols[cols[i]] = False
+            q += 1
+    return matches, np.flatnonzero(free_rows), np.flatnonzero(free_cols)
