@@ -46,7 +46,7 @@ class GroundPlane:
         roll = math.atan2(float(u[0]), float(-u[1]))
         return cls(float(camera_height), pitch, roll)
 
-    @property
+    @cached_property
     def up(self) -> np.ndarray:
         """(3,) unit normal of the floor pointing up, in the camera frame."""
         cp, sp = math.cos(self.pitch), math.sin(self.pitch)

@@ -174,6 +174,7 @@ class FitResult:
 
 _ROOT_T = DOF_LAYOUT.kind == 0
 _ROTATION = DOF_LAYOUT.kind == 1  # (D,) bool: the rotation DOFs
+_ALL_DOFS = np.ones(NUM_DOFS, bool)
 _ROOT_DOFS = np.arange(NUM_DOFS) < 6
 _TZ = DOF_LAYOUT.index("root_tz")
 
@@ -247,7 +248,7 @@ def fit(
     p = theta0.shape[0]
     if theta0.shape != (p, NUM_DOFS) or prob.size != p:
         raise ValueError(f"fit: expected theta0 ({prob.size}, {NUM_DOFS}), got {theta0.shape}")
-    fmask = np.ones(NUM_DOFS, bool) if free is None else np.asarray(free, bool)
+    fmask = _ALL_DOFS if free is None else np.asarray(free, bool)
     n3 = np.maximum(prob.weight_3d.sum(axis=1), 1e-9)
     if method == "lm":
         # Each person's whole LM loop in one compiled call (kernels.lm_fit).
