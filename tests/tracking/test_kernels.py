@@ -314,3 +314,44 @@ def test_assign_matches_its_numpy(shape: tuple[int, int]) -> None:
         np.testing.assert_array_equal(matches, want)
         np.testing.assert_array_equal(free_rows, np.setdiff1d(np.arange(n), want[:, 0]))
         np.testing.assert_array_equal(free_cols, np.setdiff1d(np.arange(m), want[:, 1]))
+
+
+def test_fit_tracks_is_warm_start_then_fit_then_clip() -> None:
+    from xnect.tracking.camera import Camera
+    from xnect.tracking.fitting import FitProblem, fit, fit_tracks, warm_start
+    from xnect.tracking.kinematics import (
+        NUM_DOFS,
+        bone_offsets,
+        clip_to_limits,
+        forward_kinematics,
+        rest_lengths,
+    )
+
+    rng = np.random.default_rng(13)
+    n, rows, cam = 5, np.array([3, 0, 4]), Camera.from_fov(1280, 720)
+    theta = clip_to_limits(rng.normal(0, 0.3, (n, NUM_DOFS)))
+    theta[:, 2] = rng.uniform(3, 6, n)
+    rest, unit = rest_lengths(), bone_offsets(np.ones((1, J)))[0]
+    pos = forward_kinematics(theta, bone_offsets(np.tile(rest, (n, 1)))).positions
+    fields = {
+        "bone_sum": rng.uniform(0, 2, (n, J)), "bone_count": rng.integers(0, 3, (n, J)) * 1.0,
+        "finite_3d": rng.random((n, J)) > 0.1, "in_3d": pos - pos[:, :1],
+        "in_2d": cam.project(pos) + rng.normal(0, 3, (n, J, 2)), "conf": rng.random((n, J)),
+        "scale": rng.uniform(0.9, 1.1, n), "theta": theta,
+        "theta_prev": theta + rng.normal(0, 0.01, theta.shape),
+        "has_prev": np.array([True, False, True, True, False]),
+    }  # fmt: skip
+    got, rms = fit_tracks(rows, fields, rest, unit, cam)
+    f = fields
+    count = f["bone_count"][rows]
+    lengths = np.where(count > 0, f["bone_sum"][rows] / np.maximum(count, 1), rest)
+    prev = f["theta"][rows]
+    has2 = f["has_prev"][rows]
+    prob = FitProblem.new(
+        bone_offsets(lengths), np.where(f["finite_3d"][rows][..., None], f["in_3d"][rows], np.nan),
+        f["in_2d"][rows], f["conf"][rows], scale=f["scale"][rows], theta_prev=prev,
+        theta_prev2=np.where(has2[:, None], f["theta_prev"][rows], prev), has_prev2=has2,
+    )  # fmt: skip
+    res = fit(warm_start(prev, prob, cam), prob, cam, max_iter=3)
+    np.testing.assert_allclose(got, clip_to_limits(res.theta), atol=1e-12)
+    np.testing.assert_allclose(rms, res.rms_3d, atol=1e-12)

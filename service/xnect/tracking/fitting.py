@@ -175,6 +175,7 @@ class FitResult:
 _ROOT_T = DOF_LAYOUT.kind == 0
 _ROTATION = DOF_LAYOUT.kind == 1  # (D,) bool: the rotation DOFs
 _ALL_DOFS = np.ones(NUM_DOFS, bool)
+_LM_DEFAULTS = (1e-4, 1e-2, 1e-2)  # fit's tol, lam0, damping_floor
 _ROOT_DOFS = np.arange(NUM_DOFS) < 6
 _TZ = DOF_LAYOUT.index("root_tz")
 
@@ -303,6 +304,33 @@ def fit(
         iterations=iterations,
         rms_3d=np.sqrt(terms["e3d"] / max(weights.w3d, 1e-30) / n3),
     )
+
+
+def fit_tracks(
+    rows: np.ndarray,
+    tracks: dict[str, np.ndarray],
+    rest_lengths: np.ndarray,
+    rest_unit: np.ndarray,
+    camera: Camera,
+    weights: FitWeights = FitWeights(),
+    max_iter: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A tracker's per-frame fit of the tracks at rows (R,) that have a pose, in one compiled
+    call (``kernels.track_fit``): the problem as ``FitProblem.new`` builds it from each
+    track's learnt bones (``bone_sum`` / ``bone_count``, else rest_lengths (J,) along
+    rest_unit (J, 3)), filtered input (``in_3d`` where ``finite_3d``, ``in_2d``, ``conf``)
+    and ``scale``; ``warm_start`` from its last pose ``theta``; ``fit`` (LM, all DOFs) with
+    the temporal terms of ``theta`` and ``theta_prev`` (where ``has_prev``); the result
+    clipped into the limits. tracks: those fields of the track table by name. Returns θ
+    (R, D) and ``FitResult.rms_3d`` (R,)."""
+    t = tracks
+    return kernels.track_fit(
+        rows, t["bone_sum"], t["bone_count"], rest_lengths, rest_unit, t["finite_3d"],
+        t["in_3d"], t["in_2d"], t["conf"], JOINT_WEIGHTS_2D, t["scale"], t["theta"],
+        t["theta_prev"], t["has_prev"], _camera(camera), _PARENTS, JOINT_DOFS, DOF_JOINT,
+        DOF_AXIS, _ROTATION, DOF_LAYOUT.lower, DOF_LAYOUT.upper, _TZ, _reg_weights(weights),
+        _ALL_DOFS, weights.w3d, weights.w2d, max_iter, *_LM_DEFAULTS,
+    )  # fmt: skip
 
 
 def energy(

@@ -1415,3 +1415,50 @@ def assignment(
             free_rows[rows[i]] = free_cols[cols[i]] = False
             q += 1
     return matches, np.flatnonzero(free_rows), np.flatnonzero(free_cols)
+
+
+@nb.njit(cache=True, nogil=True)
+def track_fit(
+    rows: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray, rest_lengths: np.ndarray,
+    rest_unit: np.ndarray, finite_3d: np.ndarray, in_3d: np.ndarray, in_2d: np.ndarray,
+    conf: np.ndarray, joint_weights_2d: np.ndarray, scale: np.ndarray, theta: np.ndarray,
+    theta_prev: np.ndarray, has_prev: np.ndarray, camera: np.ndarray, parents: np.ndarray,
+    joint_dofs: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray, rotation: np.ndarray,
+    lower: np.ndarray, upper: np.ndarray, tz: int, reg_weights: np.ndarray, free: np.ndarray,
+    w3d: float, w2d: float, max_iter: int, tol: float, lam0: float, damping_floor: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """One frame's fit of the tracks at rows that have a pose (``fitting.fit_tracks``):
+    their problem (``track_problem``), last frame's poses θ re-placed on this frame's 2D
+    (``warm_start``), the LM (``lm_fit``) with the temporal terms of their last two poses
+    (theta_prev where has_prev, else the last pose again), and the result clipped into the
+    limits. Returns θ (R, D) and each one's RMS distance (R,) metres of the fitted
+    root-relative joints from the 3D prediction."""
+    r = rows.shape[0]
+    offsets, t3, w3, t2, w2 = track_problem(rows, bone_sum, bone_count, rest_lengths,
+                                            rest_unit, finite_3d, in_3d, in_2d, conf,
+                                            joint_weights_2d)  # fmt: skip
+    nd = theta.shape[1]
+    prev = np.empty((r, nd))
+    prev2 = np.empty((r, nd))
+    sc = np.empty(r)
+    has1 = np.ones(r, np.bool_)
+    has2 = np.empty(r, np.bool_)
+    for u in range(r):
+        k = rows[u]
+        prev[u] = theta[k]
+        has2[u] = has_prev[k]
+        prev2[u] = theta_prev[k] if has_prev[k] else theta[k]
+        sc[u] = scale[k]
+    theta0 = warm_start(prev, offsets, sc, t2, w2, camera, parents, dof_joint, dof_axis,
+                        rotation)  # fmt: skip
+    out, terms, _, _ = lm_fit(theta0, offsets, parents, sc, t3, np.sqrt(w3d * w3), t2,
+                              np.sqrt(w2d * w2), camera, joint_dofs, dof_joint, dof_axis,
+                              rotation, lower, upper, prev, prev2, has1, has2, tz, reg_weights,
+                              free, max_iter, tol, lam0, damping_floor)  # fmt: skip
+    rms = np.empty(r)
+    for u in range(r):
+        n3 = max(w3[u].sum(), 1e-9)
+        rms[u] = math.sqrt(terms[u, 0] / max(w3d, 1e-30) / n3)
+        for d in range(nd):
+            out[u, d] = min(max(out[u, d], lower[d]), upper[d])
+    return out, rms

@@ -29,10 +29,9 @@ from xnect.tracking.fitting import (
     JOINT_WEIGHTS_2D,
     FitProblem,
     FitWeights,
-    fit,
+    fit_tracks,
     initialise,
     posed,
-    warm_start,
 )
 from xnect.tracking.floor import (
     FOOT_HEIGHTS,
@@ -65,6 +64,8 @@ TENTATIVE, ACTIVE, LOST = 0, 1, 2  # track states
 _PARENT_ARR = np.array(PARENTS)
 _REST_LENGTHS = rest_lengths()
 _REST_UNIT = bone_offsets(np.ones((1, NUM_JOINTS)))[0]  # (J, 3) the rest bones' directions
+_FIT_FIELDS = ("bone_sum", "bone_count", "finite_3d", "in_3d", "in_2d", "conf", "scale", "theta",
+               "theta_prev", "has_prev")  # fmt: skip
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
 _ROOT_TRACKED, _ROOT_UNCERTAIN = 2, 1
 
@@ -590,15 +591,14 @@ class Tracker:
             tk.has_prev[new], tk.bad_frames[new] = False, 0
         if not len(old):
             return
-        prob = self._problem(old, with_prev=True)
         # Warm start: last frame's pose, re-placed in closed form on this frame's 2D (the root
-        # moves most between frames; LM then refines everything).
-        theta0 = warm_start(tk.theta[old], prob, self.camera)
-        res = fit(theta0, prob, self.camera, opt.weights, max_iter=opt.fit_iterations)
-        assert res.rms_3d is not None
+        # moves most between frames; LM then refines everything). One compiled call.
+        fields = {k: getattr(tk, k) for k in _FIT_FIELDS}
+        theta, rms_3d = fit_tracks(old, fields, _REST_LENGTHS, _REST_UNIT, self.camera,
+                                   opt.weights, opt.fit_iterations)  # fmt: skip
         tk.theta_prev[old], tk.has_prev[old] = tk.theta[old], True
-        tk.theta[old] = clip_to_limits(res.theta)
-        tk.bad_frames[old] = np.where(res.rms_3d > opt.recovery_rms, tk.bad_frames[old] + 1, 0)
+        tk.theta[old] = theta
+        tk.bad_frames[old] = np.where(rms_3d > opt.recovery_rms, tk.bad_frames[old] + 1, 0)
         failed = old[tk.bad_frames[old] >= opt.recovery_frames]
         if len(failed):
             # Tracking failed (wrong match or local minimum): a new track from here.
