@@ -355,3 +355,23 @@ def test_fit_tracks_is_warm_start_then_fit_then_clip() -> None:
     res = fit(warm_start(prev, prob, cam), prob, cam, max_iter=3)
     np.testing.assert_allclose(got, clip_to_limits(res.theta), atol=1e-12)
     np.testing.assert_allclose(rms, res.rms_3d, atol=1e-12)
+
+
+def test_posed_tracks_is_the_learnt_bones_then_posed() -> None:
+    from xnect.tracking.camera import Camera
+    from xnect.tracking.fitting import posed, posed_tracks
+    from xnect.tracking.kinematics import NUM_DOFS, bone_offsets, rest_lengths
+
+    rng = np.random.default_rng(14)
+    n, rows, cam = 4, np.array([2, 0]), Camera.from_fov(640, 480)
+    rest, unit = rest_lengths(), bone_offsets(np.ones((1, J)))[0]
+    f = {"bone_sum": rng.uniform(0, 2, (n, J)), "bone_count": rng.integers(0, 3, (n, J)) * 1.0,
+         "scale": rng.uniform(0.9, 1.1, n), "theta": rng.normal(0, 0.3, (n, NUM_DOFS))}  # fmt: skip
+    f["theta"][:, 2] = 4.0
+    offsets, pos, quats, px = posed_tracks(rows, f, rest, unit, cam)
+    count = f["bone_count"][rows]
+    want = bone_offsets(np.where(count > 0, f["bone_sum"][rows] / np.maximum(count, 1), rest))
+    np.testing.assert_array_equal(offsets, want)
+    for g, w in zip((pos, quats, px), posed(f["theta"][rows], want, f["scale"][rows], cam),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(g, w)

@@ -333,6 +333,24 @@ def fit_tracks(
     )  # fmt: skip
 
 
+def posed_tracks(
+    rows: np.ndarray,
+    tracks: dict[str, np.ndarray],
+    rest_lengths: np.ndarray,
+    rest_unit: np.ndarray,
+    camera: Camera,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The tracks at rows (R,) as ``posed`` gives them, in one compiled call
+    (``kernels.track_pose``): their bone offsets (R, J, 3) from ``bone_sum`` / ``bone_count``
+    (else rest_lengths (J,) along rest_unit (J, 3)), then from ``theta`` and ``scale`` the
+    joint positions, quaternions and projections. tracks: those fields by name."""
+    t = tracks
+    return kernels.track_pose(
+        rows, t["bone_sum"], t["bone_count"], rest_lengths, rest_unit, t["scale"], t["theta"],
+        _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, _ROTATION,
+    )  # fmt: skip
+
+
 def energy(
     theta: np.ndarray, prob: FitProblem, camera: Camera, weights: FitWeights = FitWeights()
 ) -> dict[str, np.ndarray]:

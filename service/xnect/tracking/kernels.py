@@ -1270,6 +1270,26 @@ def principal_extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarra
 
 
 @nb.njit(cache=True, nogil=True)
+def track_offsets(
+    rows: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray, rest_lengths: np.ndarray,
+    rest_unit: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """The bone offsets (R, J, 3) of the tracks at rows: the rest directions (J, 3) × each
+    bone's learnt mean length (bone_sum / bone_count; the rest length where none was
+    learnt)."""
+    r, nj = rows.shape[0], rest_lengths.shape[0]
+    offsets = np.empty((r, nj, 3))
+    for u in range(r):
+        k = rows[u]
+        for j in range(nj):
+            n = bone_count[k, j]
+            length = bone_sum[k, j] / max(n, 1.0) if n > 0 else rest_lengths[j]
+            for a in range(3):
+                offsets[u, j, a] = rest_unit[j, a] * length
+    return offsets
+
+
+@nb.njit(cache=True, nogil=True)
 def track_problem(
     rows: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray, rest_lengths: np.ndarray,
     rest_unit: np.ndarray, finite_3d: np.ndarray, in_3d: np.ndarray, in_2d: np.ndarray,
@@ -1282,7 +1302,7 @@ def track_problem(
     2) the filtered 2D where finite with weight_2d (R, J) = joint_weights_2d × confidence
     clipped to [0, 1] (0 where the 2D or the confidence is not finite)."""
     r, nj = rows.shape[0], conf.shape[1]
-    offsets = np.empty((r, nj, 3))
+    offsets = track_offsets(rows, bone_sum, bone_count, rest_lengths, rest_unit)
     t3 = np.zeros((r, nj, 3))
     w3 = np.zeros((r, nj))
     t2 = np.zeros((r, nj, 2))
@@ -1290,10 +1310,6 @@ def track_problem(
     for u in range(r):
         k = rows[u]
         for j in range(nj):
-            n = bone_count[k, j]
-            length = bone_sum[k, j] / max(n, 1.0) if n > 0 else rest_lengths[j]
-            for a in range(3):
-                offsets[u, j, a] = rest_unit[j, a] * length
             x0, x1, x2 = in_3d[k, j, 0], in_3d[k, j, 1], in_3d[k, j, 2]
             if finite_3d[k, j] and math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2):
                 t3[u, j, 0], t3[u, j, 1], t3[u, j, 2] = x0, x1, x2
@@ -1462,3 +1478,23 @@ def track_fit(
         for d in range(nd):
             out[u, d] = min(max(out[u, d], lower[d]), upper[d])
     return out, rms
+
+
+@nb.njit(cache=True, nogil=True)
+def track_pose(
+    rows: np.ndarray, bone_sum: np.ndarray, bone_count: np.ndarray, rest_lengths: np.ndarray,
+    rest_unit: np.ndarray, scale: np.ndarray, theta: np.ndarray, camera: np.ndarray,
+    parents: np.ndarray, dof_joint: np.ndarray, dof_axis: np.ndarray, rotation: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The tracks at rows as output (``Tracker._people``): their bone offsets
+    (``track_offsets``) and, from their poses θ and size factors, the joint positions,
+    quaternions and projections of ``posed``."""
+    offsets = track_offsets(rows, bone_sum, bone_count, rest_lengths, rest_unit)
+    r = rows.shape[0]
+    th = np.empty((r, theta.shape[1]))
+    sc = np.empty(r)
+    for u in range(r):
+        th[u], sc[u] = theta[rows[u]], scale[rows[u]]
+    positions, quats, px = posed(th, offsets, sc, camera, parents, dof_joint, dof_axis,
+                                 rotation)  # fmt: skip
+    return offsets, positions, quats, px

@@ -31,7 +31,7 @@ from xnect.tracking.fitting import (
     FitWeights,
     fit_tracks,
     initialise,
-    posed,
+    posed_tracks,
 )
 from xnect.tracking.floor import (
     FOOT_HEIGHTS,
@@ -66,6 +66,7 @@ _REST_LENGTHS = rest_lengths()
 _REST_UNIT = bone_offsets(np.ones((1, NUM_JOINTS)))[0]  # (J, 3) the rest bones' directions
 _FIT_FIELDS = ("bone_sum", "bone_count", "finite_3d", "in_3d", "in_2d", "conf", "scale", "theta",
                "theta_prev", "has_prev")  # fmt: skip
+_POSE_FIELDS = ("bone_sum", "bone_count", "scale", "theta")
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
 _ROOT_TRACKED, _ROOT_UNCERTAIN = 2, 1
 
@@ -356,13 +357,6 @@ class _Tracks:
         for bank in (self.f2d, self.f3d, self.f_height):
             bank.keep(mask)
 
-    def lengths(self, rows: np.ndarray) -> np.ndarray:
-        """(R, J) bone lengths of rows: the mean of the learnt ones, the rest lengths where
-        none was learnt."""
-        count = self.bone_count[rows]
-        mean = self.bone_sum[rows] / np.maximum(count, 1)
-        return np.where(count > 0, mean, _REST_LENGTHS)
-
     def restart_placement(self, rows: np.ndarray) -> None:
         self.has_root[rows] = False
         self.root_outliers[rows] = 0
@@ -618,10 +612,10 @@ class Tracker:
         if not len(rows):
             return []
         opt, tk = self.options, self._tracks
-        theta = tk.theta[rows]
-        offsets = bone_offsets(tk.lengths(rows))
-        scale = tk.scale[rows]
-        positions, quats, px = posed(theta, offsets, scale, self.camera)
+        fields = {k: getattr(tk, k) for k in _POSE_FIELDS}
+        offsets, positions, quats, px = posed_tracks(rows, fields, _REST_LENGTHS, _REST_UNIT,
+                                                     self.camera)  # fmt: skip
+        theta, scale = tk.theta[rows], tk.scale[rows]
         conf = tk.conf[rows]
         placed = self._place(rows, positions, quats[:, 0], conf, t_us)
         state = np.where(
