@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from xnect.tracking import kernels
+from xnect.tracking import kernels, roots
 from xnect.tracking.camera import GroundPlane
 from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, FloorEstimator, FloorOptions
 from xnect.tracking.identity import TORSO_JOINTS, _smoothing_band, _smoothing_matrix
@@ -106,9 +106,16 @@ def test_planted_feet_and_placement_frames_match_numpy() -> None:
     rot = plane.world_rotation
     root_q = rng.normal(0, 1, (6, 4))
     root_q /= np.linalg.norm(root_q, axis=1, keepdims=True)
-    world, camera, world_q = kernels.floor_frames(pos, size, x, height, rot,
-                                                  plane.camera_height, plane.world_quaternion,
-                                                  root_q)  # fmt: skip
+    cov = rng.normal(0, 0.2, (6, 4, 4))
+    cov = cov @ cov.transpose(0, 2, 1)  # positive definite
+    skipped = np.array([False, True, False, False, True, False])
+    world, camera, world_q, sd, state = kernels.floor_frames(
+        pos, size, x, height, rot, plane.camera_height, plane.world_quaternion, root_q, cov,
+        skipped, 0.25,
+    )  # fmt: skip
+    want_sd = roots.position_sd(cov)
+    np.testing.assert_allclose(sd, want_sd, atol=1e-12)
+    np.testing.assert_array_equal(state, np.where((want_sd > 0.25) | skipped, 1, 2))
     root = np.stack([x[:, 0], height, x[:, 1]], axis=1)
     want = root[:, None] + ((pos - pos[:, :1]) * size[:, None, None]) @ rot.T
     np.testing.assert_allclose(world, want, atol=1e-12)
@@ -375,3 +382,10 @@ def test_posed_tracks_is_the_learnt_bones_then_posed() -> None:
     for g, w in zip((pos, quats, px), posed(f["theta"][rows], want, f["scale"][rows], cam),
                     strict=True):  # fmt: skip
         np.testing.assert_array_equal(g, w)
+
+
+def test_joint_states_match_numpy() -> None:
+    rng = np.random.default_rng(15)
+    conf, fin3 = rng.random((5, J)), rng.random((5, J)) > 0.5
+    want = np.where(conf >= 0.5, 2, np.where((conf >= 0.2) | fin3, 1, 0))
+    np.testing.assert_array_equal(kernels.joint_states(conf, fin3, 0.5, 0.2), want)

@@ -951,16 +951,22 @@ def floor_roots(
 def floor_frames(
     positions: np.ndarray, size: np.ndarray, x: np.ndarray, height: np.ndarray,
     rot: np.ndarray, camera_height: float, world_q: np.ndarray, root_q: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    cov: np.ndarray, skipped: np.ndarray, uncertain_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """The placed people (P, J, 3) in the world frame and the camera frame: each person's
     root-relative skeleton (positions, camera frame) × size (P,), turned into the world (rot
     (3, 3), as the quaternion world_q (4,) x, y, z, w), at the filtered floor position
-    x[:, :2] (P, 4) and root height (P,); and the roots' world rotations (P, 4), world_q ⊗
-    root_q (the camera-relative root rotations (P, 4)), with w ≥ 0."""
+    x[:, :2] (P, 4) and root height (P,); the roots' world rotations (P, 4), world_q ⊗
+    root_q (the camera-relative root rotations (P, 4)), with w ≥ 0; the floor position's
+    standard deviation along its worst axis (P,) (``roots.position_sd`` of cov (P, 4, 4))
+    and the root state (P,) int8: 1 uncertain (that sd above uncertain_m, or the
+    measurement skipped), else 2."""
     p, nj = positions.shape[0], positions.shape[1]
     world = np.empty((p, nj, 3))
     camera = np.empty((p, nj, 3))
     quat = np.empty((p, 4))
+    sd = np.empty(p)
+    state = np.empty(p, np.int8)
     ax, ay, az, aw = world_q[0], world_q[1], world_q[2], world_q[3]
     for i in range(p):
         root = (x[i, 0], height[i], x[i, 1])
@@ -980,7 +986,10 @@ def floor_frames(
         q3 = aw * bw - ax * bx - ay * by - az * bz
         sign = -1.0 if q3 < 0 else 1.0
         quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3] = sign * q0, sign * q1, sign * q2, sign * q3
-    return world, camera, quat
+        a, b, c = cov[i, 0, 0], 0.5 * (cov[i, 0, 1] + cov[i, 1, 0]), cov[i, 1, 1]
+        sd[i] = math.sqrt(0.5 * (a + c) + math.sqrt((0.5 * (a - c)) ** 2 + b * b))
+        state[i] = 1 if sd[i] > uncertain_m or skipped[i] else 2
+    return world, camera, quat, sd, state
 
 
 # --------------------------------------------------------------------------- detections
@@ -1498,3 +1507,17 @@ def track_pose(
     positions, quats, px = posed(th, offsets, sc, camera, parents, dof_joint, dof_axis,
                                  rotation)  # fmt: skip
     return offsets, positions, quats, px
+
+
+@nb.njit(cache=True, nogil=True)
+def joint_states(
+    confidence: np.ndarray, finite_3d: np.ndarray, tracked: float, inferred: float
+) -> np.ndarray:
+    """Per joint (P, J) int8: 2 tracked (confidence ≥ tracked), 1 inferred (≥ inferred, or a
+    finite 3D prediction), 0 not tracked."""
+    out = np.zeros(confidence.shape, np.int8)
+    for i in range(confidence.shape[0]):
+        for j in range(confidence.shape[1]):
+            c = confidence[i, j]
+            out[i, j] = 2 if c >= tracked else (1 if c >= inferred or finite_3d[i, j] else 0)
+    return out

@@ -23,7 +23,7 @@ import numpy as np
 
 from xnect.pipeline.types import FramePoses, StageTimings
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
-from xnect.tracking import kernels, roots
+from xnect.tracking import kernels
 from xnect.tracking.camera import Camera, GroundPlane
 from xnect.tracking.fitting import (
     JOINT_WEIGHTS_2D,
@@ -68,7 +68,7 @@ _FIT_FIELDS = ("bone_sum", "bone_count", "finite_3d", "in_3d", "in_2d", "conf", 
                "theta_prev", "has_prev")  # fmt: skip
 _POSE_FIELDS = ("bone_sum", "bone_count", "scale", "theta")
 _ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
-_ROOT_TRACKED, _ROOT_UNCERTAIN = 2, 1
+_ROOT_TRACKED = 2  # root_state: 2 tracked, 1 uncertain (kernels.floor_frames)
 
 
 @dataclass(frozen=True)
@@ -618,11 +618,8 @@ class Tracker:
         theta, scale = tk.theta[rows], tk.scale[rows]
         conf = tk.conf[rows]
         placed = self._place(rows, positions, quats[:, 0], conf, t_us)
-        state = np.where(
-            conf >= opt.tracked_confidence,
-            2,
-            np.where((conf >= opt.inferred_confidence) | tk.finite_3d[rows], 1, 0),
-        ).astype(np.int8)
+        state = kernels.joint_states(conf, tk.finite_3d[rows], opt.tracked_confidence,
+                                     opt.inferred_confidence)  # fmt: skip
         dofs = theta.copy()
         dofs[:, 0:3] = placed.camera[:, 0]
         return [
@@ -692,12 +689,10 @@ class Tracker:
             height = root_w[:, 1]
         # The roots' world rotation: the camera-to-world rotation after the camera-relative
         # root.
-        world, camera, world_q = kernels.floor_frames(
+        world, camera, world_q, sd, state = kernels.floor_frames(
             positions, size, x, height, rot, plane.camera_height, plane.world_quaternion,
-            root_rotations,
+            root_rotations, cov, outlier, ro.uncertain_m,
         )  # fmt: skip
-        sd = roots.position_sd(cov)
-        state = np.where((sd > ro.uncertain_m) | outlier, _ROOT_UNCERTAIN, _ROOT_TRACKED)
         return _Placed(plane, camera, world, world_q, size, state, sd)
 
 
