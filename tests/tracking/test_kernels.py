@@ -193,9 +193,20 @@ def test_match_cost_matches_the_dissimilarities_it_sums() -> None:
     j3d, raw3 = rng.normal(0, 0.3, (n, J, 3)), rng.normal(0, 0.3, (m, J, 3))
     vel, dt, box_h = rng.normal(0, 30, (m, 2)), rng.uniform(0.03, 0.5, m), rng.uniform(50, 300, m)
     w = MatchWeights()
-    got = kernels.match_cost(hists, j2d, conf, j3d, app, raw, vel, dt, tconf, box_h, raw3,
-                             w.appearance, w.pose_2d, w.pose_3d, w.max_cost, w.gate_2d, 0.3,
-                             1e6)  # fmt: skip
+    # The tracks as rows of a larger table, in another order.
+    order = rng.permutation(m + 2)
+    rows = np.argsort(order)[:m]  # table row of track b: rows[b]
+
+    def table(a: np.ndarray) -> np.ndarray:
+        out = np.zeros((m + 2, *a.shape[1:]), a.dtype)
+        out[rows] = a
+        return out
+
+    box = np.zeros((m, 4))
+    box[:, 3] = box_h
+    got = kernels.match_cost(hists, j2d, conf, j3d, rows, table(app), table(raw), table(vel), dt,
+                             table(tconf), table(box), table(raw3), w.appearance, w.pose_2d,
+                             w.pose_3d, w.max_cost, w.gate_2d, 0.3, 1e6)  # fmt: skip
     d2, d3 = pose_distances(j2d, conf, raw + vel[:, None] * dt[:, None, None], tconf, box_h,
                             j3d, raw3)  # fmt: skip
     cost = w.appearance * appearance_distance(hists, app) + w.pose_2d * d2 + w.pose_3d * d3

@@ -1233,28 +1233,35 @@ def _dot(x: np.ndarray, y: np.ndarray) -> float:
 
 @nb.njit(cache=True, nogil=True)
 def match_cost(
-    hists: np.ndarray, j2d: np.ndarray, conf: np.ndarray, j3d: np.ndarray,
+    hists: np.ndarray, j2d: np.ndarray, conf: np.ndarray, j3d: np.ndarray, rows: np.ndarray,
     appearance: np.ndarray, raw_2d: np.ndarray, velocity: np.ndarray, dt: np.ndarray,
-    track_conf: np.ndarray, box_h: np.ndarray, raw_3d: np.ndarray, w_app: float, w_2d: float,
+    track_conf: np.ndarray, box: np.ndarray, raw_3d: np.ndarray, w_app: float, w_2d: float,
     w_3d: float, max_cost: float, gate_2d: float, min_confidence: float, big: float,
 ) -> np.ndarray:  # fmt: skip
-    """The first matching stage's cost (N, M) of N detections against M tracks
-    (``Tracker._match``): the weighted sum of the appearance (``identity
-    .appearance_distance`` of the histograms (N, A, B) against the tracks' (M, A, B)), 2D
-    and 3D pose dissimilarities (``identity.pose_distances``: the tracks' last raw 2D moved
-    by their velocity (M, 2) px/s over dt (M,) s, scaled by their box heights (M,)), +inf
+    """The first matching stage's cost (N, M) of N detections against the M tracks at rows
+    of the track table (``Tracker._match``): the weighted sum of the appearance
+    (``identity.appearance_distance`` of the histograms (N, A, B) against the tracks'),
+    2D and 3D pose dissimilarities (``identity.pose_distances``: the tracks' last raw 2D
+    moved by their velocity (px/s) over dt (M,) s, scaled by their box heights), +inf
     outside the 2D gate or above max_cost."""
-    n, m = hists.shape[0], appearance.shape[0]
+    n, m = hists.shape[0], rows.shape[0]
     k = hists.shape[1] * hists.shape[2]
+    nj = raw_2d.shape[1]
     sa = np.sqrt(hists.reshape(n, k).astype(np.float64))
-    sb = np.sqrt(appearance.reshape(m, k).astype(np.float64))
-    predicted = np.empty(raw_2d.shape)
+    sb = np.empty((m, k))
+    predicted = np.empty((m, nj, 2))
+    tc = np.empty((m, nj))
+    box_h = np.empty(m)
+    r3 = np.empty((m, nj, 3))
     for b in range(m):
-        for j in range(raw_2d.shape[1]):
-            predicted[b, j, 0] = raw_2d[b, j, 0] + velocity[b, 0] * dt[b]
-            predicted[b, j, 1] = raw_2d[b, j, 1] + velocity[b, 1] * dt[b]
-    d2, d3 = pose_distances(j2d, conf, predicted, track_conf, box_h, j3d, raw_3d,
-                            min_confidence, big)  # fmt: skip
+        t = rows[b]
+        sb[b] = np.sqrt(appearance[t].reshape(k).astype(np.float64))
+        for j in range(nj):
+            predicted[b, j, 0] = raw_2d[t, j, 0] + velocity[t, 0] * dt[b]
+            predicted[b, j, 1] = raw_2d[t, j, 1] + velocity[t, 1] * dt[b]
+        tc[b], r3[b] = track_conf[t], raw_3d[t]
+        box_h[b] = max(box[t, 3] - box[t, 1], 1.0)
+    d2, d3 = pose_distances(j2d, conf, predicted, tc, box_h, j3d, r3, min_confidence, big)
     ta, tb = sa.sum(axis=1), sb.sum(axis=1)  # 0: an empty histogram
     cost = np.empty((n, m))
     for a in range(n):

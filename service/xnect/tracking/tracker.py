@@ -455,10 +455,9 @@ class Tracker:
         if recent.size and det.size:
             m = opt.match
             cost = kernels.match_cost(
-                det.hists, det.j2d, det.conf, det.j3d, tk.appearance[recent], tk.raw_2d[recent],
-                tk.velocity[recent], age[recent], tk.conf[recent],
-                np.maximum(tk.box[recent, 3] - tk.box[recent, 1], 1.0), tk.raw_3d[recent],
-                m.appearance, m.pose_2d, m.pose_3d, m.max_cost, m.gate_2d, 0.3, 1e6,
+                det.hists, det.j2d, det.conf, det.j3d, recent, tk.appearance, tk.raw_2d,
+                tk.velocity, age[recent], tk.conf, tk.box, tk.raw_3d, m.appearance, m.pose_2d,
+                m.pose_3d, m.max_cost, m.gate_2d, 0.3, 1e6,
             )  # fmt: skip
             matches, unmatched, _ = assign(cost)
             rows = recent[matches[:, 1]]
