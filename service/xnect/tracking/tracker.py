@@ -712,7 +712,7 @@ class _Placed:
 
 def warm_up(frames: int = 3) -> None:
     """Track two made-up people for a few frames, so that the compiled kernels are loaded
-    (numba's on-disk cache, for the array layouts real frames give: about 0.5 s on a process's
+    (numba's on-disk cache, for the array layouts real frames give: about 0.55 s on a process's
     first tracker update) before a real stream's first frame. The people: the rest skeleton
     4 m in front of a 640 × 480 camera, 1 m apart, moving a pixel a frame."""
     width, height = 640, 480
