@@ -5,13 +5,36 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from xnect.tracking import kernels, roots
-from xnect.tracking.camera import GroundPlane
+from xnect.skeleton import PARENTS
+from xnect.tracking import kernels
+from xnect.tracking.camera import Camera, GroundPlane
+from xnect.tracking.fitting import FitProblem
 from xnect.tracking.floor import FOOT_HEIGHTS, FOOT_JOINTS, FloorEstimator, FloorOptions
 from xnect.tracking.identity import TORSO_JOINTS, _smoothing_band, _smoothing_matrix
-from xnect.tracking.kinematics import canonical_quaternions, quaternion_product
+from xnect.tracking.kinematics import DOF_AXIS, DOF_JOINT, DOF_LAYOUT
 
 J = 28
+# The skeleton arguments of the pose kernels: parents, each DOF's joint and axis, rotations.
+_SKELETON = (np.array(PARENTS, np.int64), DOF_JOINT, DOF_AXIS, DOF_LAYOUT.kind == 1)
+
+
+def _camera(cam: Camera) -> np.ndarray:
+    return np.array([cam.fx, cam.fy, cam.cx, cam.cy])
+
+
+def _warm_start(theta: np.ndarray, prob: FitProblem, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy of the warm start: each pose's root translation from translation_from_2d,
+    kept where it is defined (which people: the second result)."""
+    from xnect.tracking.fitting import translation_from_2d
+    from xnect.tracking.kinematics import forward_kinematics
+
+    rel = forward_kinematics(theta, prob.offsets).positions - theta[:, None, 0:3]
+    t0 = translation_from_2d(prob.scale[:, None, None] * rel, prob.target_2d, prob.weight_2d,
+                             cam, fallback_depth=None)  # fmt: skip
+    out = theta.copy()
+    ok = np.isfinite(t0).all(axis=1)
+    out[ok, 0:3] = t0[ok]
+    return out, ok
 
 
 def _detections(rng: np.random.Generator, p: int) -> tuple[np.ndarray, ...]:
@@ -113,14 +136,21 @@ def test_planted_feet_and_placement_frames_match_numpy() -> None:
         pos, size, x, height, rot, plane.camera_height, plane.world_quaternion, root_q, cov,
         skipped, 0.25,
     )  # fmt: skip
-    want_sd = roots.position_sd(cov)
+    a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
+    want_sd = np.sqrt(0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b))
     np.testing.assert_allclose(sd, want_sd, atol=1e-12)
     np.testing.assert_array_equal(state, np.where((want_sd > 0.25) | skipped, 1, 2))
     root = np.stack([x[:, 0], height, x[:, 1]], axis=1)
     want = root[:, None] + ((pos - pos[:, :1]) * size[:, None, None]) @ rot.T
     np.testing.assert_allclose(world, want, atol=1e-12)
     np.testing.assert_allclose(camera, (want - plane.camera_position) @ rot, atol=1e-12)
-    want_q = canonical_quaternions(quaternion_product(plane.world_quaternion[None], root_q))
+    ax, ay, az, aw = plane.world_quaternion
+    bx, by, bz, bw = root_q.T
+    want_q = np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                       aw * by - ax * bz + ay * bw + az * bx,
+                       aw * bz + ax * by - ay * bx + az * bw,
+                       aw * bw - ax * bx - ay * by - az * bz], axis=1)  # fmt: skip
+    want_q = np.where(want_q[:, 3:] < 0, -want_q, want_q)  # w ≥ 0
     np.testing.assert_allclose(world_q, want_q, atol=1e-12)
 
 
@@ -216,8 +246,6 @@ def test_match_cost_matches_the_dissimilarities_it_sums() -> None:
 
 
 def test_warm_start_matches_the_closed_form_translation() -> None:
-    from xnect.tracking.camera import Camera
-    from xnect.tracking.fitting import FitProblem, translation_from_2d, warm_start
     from xnect.tracking.kinematics import (
         NUM_DOFS,
         bone_offsets,
@@ -237,14 +265,11 @@ def test_warm_start_matches_the_closed_form_translation() -> None:
     conf[3, 2:] = 0.0  # too few joints: the translation is kept as it was
     prob = FitProblem.new(off, np.zeros((p, J, 3)), target, conf,
                           scale=rng.uniform(0.9, 1.1, p))  # fmt: skip
-    rel = forward_kinematics(theta, prob.offsets).positions - theta[:, None, 0:3]
-    t0 = translation_from_2d(prob.scale[:, None, None] * rel, prob.target_2d, prob.weight_2d,
-                             cam, fallback_depth=None)  # fmt: skip
-    want = theta.copy()
-    ok = np.isfinite(t0).all(axis=1)
-    want[ok, 0:3] = t0[ok]
+    want, ok = _warm_start(theta, prob, cam)
     assert ok.sum() == p - 1
-    np.testing.assert_allclose(warm_start(theta, prob, cam), want, atol=1e-9)
+    got = kernels.warm_start(theta, prob.offsets, prob.scale, prob.target_2d, prob.weight_2d,
+                             _camera(cam), *_SKELETON)  # fmt: skip
+    np.testing.assert_allclose(got, want, atol=1e-9)
 
 
 def test_principal_extents_match_numpy() -> None:
@@ -257,8 +282,7 @@ def test_principal_extents_match_numpy() -> None:
 
 
 def test_track_problem_and_posed_match_their_numpy() -> None:
-    from xnect.tracking.camera import Camera
-    from xnect.tracking.fitting import JOINT_WEIGHTS_2D, FitProblem, posed
+    from xnect.tracking.fitting import JOINT_WEIGHTS_2D
     from xnect.tracking.kinematics import (
         NUM_DOFS,
         bone_offsets,
@@ -290,7 +314,7 @@ def test_track_problem_and_posed_match_their_numpy() -> None:
     theta = rng.normal(0, 0.4, (3, NUM_DOFS))
     theta[:, 2] = [3.0, 0.0, -1.0]  # a root at and behind the camera: projected at 1 mm
     scale, cam = rng.uniform(0.9, 1.1, 3), Camera.from_fov(640, 480)
-    pos, quats, px = posed(theta, want.offsets, scale, cam)
+    pos, quats, px = kernels.posed(theta, want.offsets, scale, _camera(cam), *_SKELETON)
     pose = forward_kinematics(theta, want.offsets, scale)
     np.testing.assert_allclose(pos, pose.positions, atol=1e-12)
     np.testing.assert_allclose(quats, pose.quaternions(), atol=1e-12)
@@ -335,8 +359,7 @@ def test_assign_matches_its_numpy(shape: tuple[int, int]) -> None:
 
 
 def test_fit_tracks_is_warm_start_then_fit_then_clip() -> None:
-    from xnect.tracking.camera import Camera
-    from xnect.tracking.fitting import FitProblem, fit, fit_tracks, warm_start
+    from xnect.tracking.fitting import fit, fit_tracks
     from xnect.tracking.kinematics import (
         NUM_DOFS,
         bone_offsets,
@@ -370,15 +393,14 @@ def test_fit_tracks_is_warm_start_then_fit_then_clip() -> None:
         f["in_2d"][rows], f["conf"][rows], scale=f["scale"][rows], theta_prev=prev,
         theta_prev2=np.where(has2[:, None], f["theta_prev"][rows], prev), has_prev2=has2,
     )  # fmt: skip
-    res = fit(warm_start(prev, prob, cam), prob, cam, max_iter=3)
+    res = fit(_warm_start(prev, prob, cam)[0], prob, cam, max_iter=3)
     np.testing.assert_allclose(got, clip_to_limits(res.theta), atol=1e-12)
     np.testing.assert_allclose(rms, res.rms_3d, atol=1e-12)
 
 
 def test_posed_tracks_is_the_learnt_bones_then_posed() -> None:
-    from xnect.tracking.camera import Camera
-    from xnect.tracking.fitting import posed, posed_tracks
-    from xnect.tracking.kinematics import NUM_DOFS, bone_offsets, rest_lengths
+    from xnect.tracking.fitting import posed_tracks
+    from xnect.tracking.kinematics import NUM_DOFS, bone_offsets, forward_kinematics, rest_lengths
 
     rng = np.random.default_rng(14)
     n, rows, cam = 4, np.array([2, 0]), Camera.from_fov(640, 480)
@@ -390,9 +412,10 @@ def test_posed_tracks_is_the_learnt_bones_then_posed() -> None:
     count = f["bone_count"][rows]
     want = bone_offsets(np.where(count > 0, f["bone_sum"][rows] / np.maximum(count, 1), rest))
     np.testing.assert_array_equal(offsets, want)
-    for g, w in zip((pos, quats, px), posed(f["theta"][rows], want, f["scale"][rows], cam),
-                    strict=True):  # fmt: skip
-        np.testing.assert_array_equal(g, w)
+    pose = forward_kinematics(f["theta"][rows], want, f["scale"][rows])
+    np.testing.assert_allclose(pos, pose.positions, atol=1e-12)
+    np.testing.assert_allclose(quats, pose.quaternions(), atol=1e-12)
+    np.testing.assert_allclose(px, cam.project(pose.positions), atol=1e-9)
 
 
 def test_joint_states_match_numpy() -> None:

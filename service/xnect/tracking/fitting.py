@@ -319,7 +319,8 @@ def fit_tracks(
     call (``kernels.track_fit``): the problem as ``FitProblem.new`` builds it from each
     track's learnt bones (``bone_sum`` / ``bone_count``, else rest_lengths (J,) along
     rest_unit (J, 3)), filtered input (``in_3d`` where ``finite_3d``, ``in_2d``, ``conf``)
-    and ``scale``; ``warm_start`` from its last pose ``theta``; ``fit`` (LM, all DOFs) with
+    and ``scale``; the warm start from its last pose ``theta`` (its root translation in
+    closed form, as ``translation_from_2d``); ``fit`` (LM, all DOFs) with
     the temporal terms of ``theta`` and ``theta_prev`` (where ``has_prev``); the result
     clipped into the limits. tracks: those fields of the track table by name. Returns θ
     (R, D) and ``FitResult.rms_3d`` (R,)."""
@@ -340,10 +341,12 @@ def posed_tracks(
     rest_unit: np.ndarray,
     camera: Camera,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The tracks at rows (R,) as ``posed`` gives them, in one compiled call
-    (``kernels.track_pose``): their bone offsets (R, J, 3) from ``bone_sum`` / ``bone_count``
-    (else rest_lengths (J,) along rest_unit (J, 3)), then from ``theta`` and ``scale`` the
-    joint positions, quaternions and projections. tracks: those fields by name."""
+    """The tracks at rows (R,) for output, in one compiled call (``kernels.track_pose``):
+    their bone offsets (R, J, 3) from ``bone_sum`` / ``bone_count`` (else rest_lengths (J,)
+    along rest_unit (J, 3)), then from ``theta`` and ``scale`` the joint positions (R, J, 3)
+    camera frame (``forward_kinematics``), parent-relative quaternions (R, J, 4) x, y, z, w
+    (``Pose.quaternions``) and projections (R, J, 2) px (``Camera.project``). tracks: those
+    fields by name."""
     t = tracks
     return kernels.track_pose(
         rows, t["bone_sum"], t["bone_count"], rest_lengths, rest_unit, t["scale"], t["theta"],
@@ -410,29 +413,6 @@ def translation_from_2d(
         ray = camera.rays(mean)
         t[bad] = ray[bad] * fallback_depth
     return t
-
-
-def posed(
-    theta: np.ndarray, offsets: np.ndarray, scale: np.ndarray, camera: Camera
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fitted poses θ (P, D) with offsets (P, J, 3) and size factors (P,) → joint positions
-    (P, J, 3) camera frame (``forward_kinematics``), parent-relative quaternions (P, J, 4)
-    x, y, z, w (``Pose.quaternions``) and projections (P, J, 2) px (``Camera.project``), in
-    one compiled pass (``kernels.posed``)."""
-    return kernels.posed(
-        np.asarray(theta, np.float64), np.asarray(offsets, np.float64),
-        np.asarray(scale, np.float64), _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, _ROTATION,
-    )  # fmt: skip
-
-
-def warm_start(theta: np.ndarray, prob: FitProblem, camera: Camera) -> np.ndarray:
-    """Poses θ (P, D) re-placed on prob's 2D: each person's root translation from
-    ``translation_from_2d`` (no fallback: kept where it is defined), in one compiled pass
-    (``kernels.warm_start``). Returns the new θ (P, D)."""
-    return kernels.warm_start(
-        np.asarray(theta, np.float64), prob.offsets, prob.scale, prob.target_2d,
-        prob.weight_2d, _camera(camera), _PARENTS, DOF_JOINT, DOF_AXIS, _ROTATION,
-    )  # fmt: skip
 
 
 def initialise(

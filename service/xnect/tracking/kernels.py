@@ -958,7 +958,8 @@ def floor_frames(
     (3, 3), as the quaternion world_q (4,) x, y, z, w), at the filtered floor position
     x[:, :2] (P, 4) and root height (P,); the roots' world rotations (P, 4), world_q ⊗
     root_q (the camera-relative root rotations (P, 4)), with w ≥ 0; the floor position's
-    standard deviation along its worst axis (P,) (``roots.position_sd`` of cov (P, 4, 4))
+    standard deviation along its worst axis (P,) (the square root of the larger eigenvalue of
+    cov's (P, 4, 4) position block, in closed form)
     and the root state (P,) int8: 1 uncertain (that sd above uncertain_m, or the
     measurement skipped), else 2."""
     p, nj = positions.shape[0], positions.shape[1]

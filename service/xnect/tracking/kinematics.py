@@ -241,23 +241,6 @@ class Pose:
         return q.reshape(*a.shape[:-1], 4)
 
 
-def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of quaternions (..., 4) x, y, z, w (the rotation b, then a)."""
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)  # fmt: skip
-
-
-def canonical_quaternions(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions with w ≥ 0 (q and −q are the same rotation)."""
-    return np.where(q[..., 3:] < 0, -q, q)
-
-
 def _unit_directions(rest_offsets: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(rest_offsets, axis=-1)
     return np.divide(rest_offsets, norm[:, None], out=np.zeros_like(rest_offsets),

@@ -97,10 +97,3 @@ def ray_covariance(
     xz = (a2 - c2) * ux * uz
     zz = a2 * uz * uz + c2 * ux * ux
     return np.stack([xx, xz, xz, zz], axis=1).reshape(-1, 2, 2)
-
-
-def position_sd(cov: np.ndarray) -> np.ndarray:
-    """(P,) standard deviation of the floor position along its worst axis, metres (the
-    square root of the position block's larger eigenvalue, in closed form)."""
-    a, b, c = cov[:, 0, 0], 0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), cov[:, 1, 1]
-    return np.asarray(np.sqrt(0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b)))

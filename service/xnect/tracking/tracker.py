@@ -553,24 +553,18 @@ class Tracker:
             tk.f3d.restart(rows)
             tk.restart_placement(rows)
 
-    def _problem(self, rows: np.ndarray, with_prev: bool) -> FitProblem:
-        """The fit's problem for the tracks at rows (as ``FitProblem.new`` builds it from
-        their learnt bones and filtered input, in one compiled pass); with_prev: with their
-        last two poses for the temporal terms."""
+    def _problem(self, rows: np.ndarray) -> FitProblem:
+        """The initialisation's problem for the tracks at rows (as ``FitProblem.new`` builds
+        it from their learnt bones and filtered input, in one compiled pass; no temporal
+        terms)."""
         tk = self._tracks
         offsets, t3, w3, t2, w2 = kernels.track_problem(
             rows, tk.bone_sum, tk.bone_count, _REST_LENGTHS, _REST_UNIT, tk.finite_3d, tk.in_3d,
             tk.in_2d, tk.conf, JOINT_WEIGHTS_2D,
         )  # fmt: skip
         p = len(rows)
-        if with_prev:
-            prev, has_prev, has_prev2 = tk.theta[rows], np.ones(p, bool), tk.has_prev[rows]
-            prev2 = np.where(has_prev2[:, None], tk.theta_prev[rows], prev)
-        else:
-            prev = prev2 = np.zeros((p, NUM_DOFS))
-            has_prev = has_prev2 = np.zeros(p, bool)
-        return FitProblem(offsets, tk.scale[rows], t3, w3, t2, w2, prev, prev2, has_prev,
-                          has_prev2)  # fmt: skip
+        none, no = np.zeros((p, NUM_DOFS)), np.zeros(p, bool)
+        return FitProblem(offsets, tk.scale[rows], t3, w3, t2, w2, none, none, no, no)
 
     def _fit(self, seen: np.ndarray) -> None:
         """One batched skeleton fit of the seen tracks that have a pose; the two-step
@@ -579,7 +573,7 @@ class Tracker:
         opt, tk = self.options, self._tracks
         new, old = seen[~tk.has_theta[seen]], seen[tk.has_theta[seen]]
         if len(new):
-            res = initialise(self._problem(new, with_prev=False), self.camera, opt.weights)
+            res = initialise(self._problem(new), self.camera, opt.weights)
             tk.theta[new], tk.has_theta[new] = clip_to_limits(res.theta), True
             tk.has_prev[new], tk.bad_frames[new] = False, 0
         if not len(old):
@@ -603,7 +597,7 @@ class Tracker:
             tk.frames[failed] = tk.bad_frames[failed] = 0
             tk.scale[failed] = 1.0
             tk.restart_placement(failed)
-            res = initialise(self._problem(failed, with_prev=False), self.camera, opt.weights)
+            res = initialise(self._problem(failed), self.camera, opt.weights)
             tk.theta[failed], tk.has_theta[failed] = clip_to_limits(res.theta), True
 
     def _people(self, rows: np.ndarray, t_us: int) -> list[TrackedPerson]:
