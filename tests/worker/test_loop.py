@@ -360,9 +360,11 @@ def test_a_session_keeps_its_last_processed_frame_only_when_asked(keep: bool) ->
 
 
 def test_warm_up_runs_on_the_stage3_thread_before_the_first_frame_and_may_fail() -> None:
-    """The worker warms Stage III (its compiled kernels) at start, on the Stage III thread,
-    and the first frame's Stage III waits for it; a warm-up that fails costs nothing else."""
+    """The worker warms Stage III (its compiled kernels) at start, on the Stage III thread;
+    it is not ready until that is done, and the first frame's Stage III waits for it; a
+    warm-up that fails costs nothing else."""
     events: list[tuple[str, str]] = []
+    loops: list[InferenceLoop] = []
     for fails in (False, True):
         events.clear()
         reg = SessionRegistry(max_sessions=2, queue_len=4)
@@ -370,16 +372,19 @@ def test_warm_up_runs_on_the_stage3_thread_before_the_first_frame_and_may_fail()
         s.add_listener(lambda out: events.append(("result", threading.current_thread().name)))
 
         def warm(fails: bool = fails) -> None:
-            time.sleep(0.2)
+            time.sleep(0.5)  # the models (none here) load meanwhile
+            assert not loops[-1].ready
             events.append(("warm", threading.current_thread().name))
             if fails:
                 raise RuntimeError("no cache")
 
         loop = InferenceLoop(reg, lambda: RecordingEstimator(), max_batch=8, warm_up=warm)
+        loops.append(loop)
         loop.start()
         try:
             reg.submit(s, PendingFrame(0, 1, image(1)))
             wait_for(lambda: len(events) == 2)
+            assert loop.ready
         finally:
             loop.stop()
         assert [e for e, _ in events] == ["warm", "result"], events

@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
 from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.wire import FrameResult, StreamError
@@ -53,7 +53,7 @@ class InferenceLoop:
         (``release_memory``, where it has one) and the freed heap (``HeapTrimmer``) go back to
         the system: RSS falls back after a load. warm_up: run on the Stage III thread at
         start, while the models load (Stage III's compiled kernels, so the first session's
-        first frame does not wait for them)."""
+        first frame does not wait for them); the loop is ``ready`` when both are done."""
         self.registry = registry
         self.load_estimator = load_estimator
         self.metrics = metrics
@@ -116,6 +116,10 @@ class InferenceLoop:
             log.exception("models failed to load")
             self._drain_with_error()
             return
+        # Ready once Stage III's kernels are loaded too: on a fresh install numba compiles them
+        # (a minute or more), and a frame accepted meanwhile would wait that long for its result.
+        while self._tracking is not None and not self._tracking.done() and not self._stop.is_set():
+            wait([self._tracking], timeout=0.25)
         self.ready = True
         self.heap.busy()  # loading left garbage behind
         log.info("models loaded, inference loop running")

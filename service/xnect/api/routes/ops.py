@@ -24,12 +24,13 @@ def healthz() -> Health:
     responses={503: {"model": Readiness, "description": "models not loaded (yet)"}},
 )
 def readyz(services: ServicesDep, response: Response) -> Readiness:
-    """Ready when the models are loaded and the inference loop runs."""
+    """Ready when the models are loaded, Stage III's compiled kernels too (compiled once on a
+    fresh install, for a minute or more), and the inference loop runs."""
     loop = services.loop
     ready = loop.ready and loop.alive
     if not ready:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
-    reason = None if ready else (loop.error or "models loading")
+    reason = None if ready else (loop.error or "models loading, or Stage III kernels compiling")
     return Readiness(ready=ready, models=services.settings.models, reason=reason)
 
 
