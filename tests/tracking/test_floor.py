@@ -171,3 +171,44 @@ def test_tracked_people_carry_the_world_frame() -> None:
     assert tracker.floor.source == "given"
     assert abs(p.world_joints[:, 1].min()) < 0.1  # standing on y = 0
     assert np.linalg.norm(p.world_root_rotation) == pytest.approx(1.0)
+
+
+def test_a_body_too_small_for_the_floor_it_stands_on_is_not_reported() -> None:
+    """vtest.avi's camera tripod: the landmark model gives it a person's 3D skeleton, so the
+    fit puts it where a person of that pixel size would stand, three times farther than the
+    floor under its foot. Beside a walker of the right size, on a given floor, the walker is
+    reported on every frame and the small one never; without the floor both are."""
+    from _synth import frame_poses, observe, person_lengths, walking_theta
+    from xnect.tracking.tracker import Tracker
+
+    ground = GroundPlane(2.5, math.radians(15))
+
+    def to_camera(world: tuple[float, float, float]) -> np.ndarray:
+        return (np.asarray(world) - ground.camera_position) @ ground.world_rotation
+
+    frames = 30
+    thetas = []
+    for x in (-0.8, 0.8):  # roots 1 m above the floor, 6 m away
+        th = walking_theta(frames)
+        th[:, 0:3] = to_camera((x, 1.0, 6.0))
+        thetas.append(th)
+    lengths = [person_lengths(seed=1), person_lengths(seed=2)]
+    small = Camera.from_fov(1280, 720)
+    adult = observe(thetas, lengths, small, seed=3)
+    # The second body as the camera sees it: a 0.3-scale figure on the same spot of the
+    # floor (its root 0.3 m up), with the adult's 3D pose (what the landmark model predicts).
+    tiny_theta = thetas[1].copy()
+    tiny_theta[:, 0:3] = to_camera((0.8, 0.3, 6.0))
+    tiny = observe([thetas[0], tiny_theta], [lengths[0], lengths[1] * 0.3], small, seed=3)
+    for given, want in ((ground, {1}), (None, {1, 2})):
+        camera = Camera.from_fov(1280, 720, ground=given)
+        tracker = Tracker(camera)
+        reported = []
+        for t in range(frames):
+            poses = frame_poses(adult, t, [0, 1], 1280, 720)
+            poses.joints_2d[1] = tiny.joints_2d[t, 1]
+            lo, hi = tiny.joints_2d[t, 1].min(axis=0), tiny.joints_2d[t, 1].max(axis=0)
+            poses.boxes[1] = [*(lo - 10), *(hi + 10)]
+            image = np.zeros((720, 1280, 3), np.uint8)
+            reported.append({p.id for p in tracker.update(image, poses, 1 + t * 33_333)})
+        assert all(r == want for r in reported), (given, reported)

@@ -170,7 +170,7 @@ def test_feet_distances_match_numpy(use_plane: bool) -> None:
                                  800.0, 0.05)  # fmt: skip
     var_pred = var_size + (3.0 / box_h) ** 2
     if not use_plane:
-        want = (log_size, np.sqrt(var_pred), log_size, var_size)
+        want = (log_size, np.sqrt(var_pred), log_size, var_size, np.full(p, np.nan))
     else:
         up, h = plane.up, plane.camera_height
         foot, c = pos[np.arange(p), FOOT_JOINTS[feet]], FOOT_HEIGHTS[feet]
@@ -179,14 +179,15 @@ def test_feet_distances_match_numpy(use_plane: bool) -> None:
             log_floor = np.log((c - h) / (foot @ up))
             cot_b = np.sqrt(np.maximum(1.0 - sin_b**2, 0.0)) / sin_b
         var_floor = (cot_b * foot_px / 800.0) ** 2 + (0.05 / (h - c)) ** 2
-        ok = (sin_b > 0.02) & np.isfinite(log_floor) & (np.abs(log_floor) < 0.7) & (h > c)
-        assert 0 < ok.sum() < p
+        meets = (sin_b > 0.02) & np.isfinite(log_floor) & (h > c)
+        ok = meets & (np.abs(log_floor) < 0.7)
+        assert 0 < ok.sum() < meets.sum() < p
         m, var_floor = np.where(ok, log_floor, 0.0), np.where(ok, var_floor, 1.0)
         w_floor, w_pred = np.where(ok, 1.0 / var_floor, 0.0), 1.0 / var_pred
         gain = np.where(ok, var_size / (var_size + var_floor), 0.0)
         want = ((w_floor * m + w_pred * log_size) / (w_floor + w_pred),
                 1.0 / np.sqrt(w_floor + w_pred), log_size + gain * (m - log_size),
-                (1.0 - gain) * var_size)  # fmt: skip
+                (1.0 - gain) * var_size, np.where(meets, log_floor, np.nan))  # fmt: skip
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-15)
 

@@ -855,7 +855,7 @@ def feet_distances(
     positions: np.ndarray, feet: np.ndarray, foot_joints: np.ndarray, foot_heights: np.ndarray,
     use_plane: bool, up: np.ndarray, height: float, box_h: np.ndarray, foot_px: np.ndarray,
     log_size: np.ndarray, var_size: np.ndarray, fy: float, contact_sigma: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Each person's distance this frame (``Tracker._place``): positions (P, J, 3) from the
     fit; feet (P,) each one's planted foot, an index into foot_joints (F,) with planted
     heights foot_heights (F,); the floor's up (3,) and camera height; box heights box_h (P,)
@@ -866,14 +866,17 @@ def feet_distances(
     ray meets the floor, by their variances. The foot's noise: its pixel noise × cot(angle
     below the horizon), plus contact_sigma over the camera height; the plane's own error is
     common to every frame and person (and to the sizes learnt from it), so it does not weigh
-    here. use_plane False: no floor, the size alone. Returns per person the log factor on
-    the fit's distance, its sd, and the log size factor and its variance after this
-    frame."""
+    here. A foot whose floor distance is off the fit's by a factor 2 or more
+    (|log| ≥ 0.7) is not taken. use_plane False: no floor, the size alone. Returns per
+    person the log factor on the fit's distance, its sd, the log size factor and its variance
+    after this frame, and the log ratio of the planted foot's floor distance to its fitted
+    distance (NaN: no floor, or the foot's ray does not meet it)."""
     p = positions.shape[0]
     log_d = log_size.copy()
     sd = np.empty(p)
     new_log = log_size.copy()
     new_var = var_size.copy()
+    ratio = np.full(p, np.nan)
     for i in range(p):
         var_pred = var_size[i] + (3.0 / box_h[i]) ** 2
         if not use_plane:
@@ -886,7 +889,10 @@ def feet_distances(
         sin_b = -along_up / max(dist, 1e-9)  # the foot's angle below the horizon
         log_floor = np.log((c - height) / along_up)
         cot_b = math.sqrt(max(1.0 - sin_b * sin_b, 0.0)) / sin_b
-        ok = sin_b > 0.02 and math.isfinite(log_floor) and abs(log_floor) < 0.7 and height > c
+        meets = sin_b > 0.02 and math.isfinite(log_floor) and height > c
+        if meets:
+            ratio[i] = log_floor
+        ok = meets and abs(log_floor) < 0.7
         w_pred = 1.0 / var_pred
         if not ok:
             sd[i] = 1.0 / math.sqrt(w_pred)
@@ -898,7 +904,7 @@ def feet_distances(
         gain = var_size[i] / (var_size[i] + var_floor)
         new_log[i] = log_size[i] + gain * (log_floor - log_size[i])
         new_var[i] = (1.0 - gain) * var_size[i]
-    return log_d, sd, new_log, new_var
+    return log_d, sd, new_log, new_var, ratio
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1378,7 +1384,7 @@ def place_tracks(
     on_floor: bool, size_sigma: float, size_drift: float, foot_sigma_px: float,
     foot_sigma_rel: float, contact_sigma: float, accel_sigma: float, gate: float,
     max_outliers: int, manoeuvre_s: float, initial_speed_sigma: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """``Tracker._place`` for the tracks at rows (P,), in place on their fields of the track
     table (``tracker._FIELDS``: the learnt size, the root filter): each one's distance from
     its planted foot (``feet_distances``; its box height sets the foot's pixel noise, a
@@ -1386,7 +1392,9 @@ def place_tracks(
     root's floor measurement and filter step (``floor_roots``; a track without a filter
     state, or every track when not on_floor, starts at its measurement). Returns per person
     the size factor (P,), the world root before the filter (P, 3), the filtered states
-    (P, 4), covariances (P, 4, 4) and which measurements were skipped (P,) bool."""
+    (P, 4), covariances (P, 4, 4), which measurements were skipped (P,) bool, and the log
+    ratio of the planted foot's floor distance to its fitted one (P,) (``feet_distances``;
+    NaN: none)."""
     p = rows.shape[0]
     box_h = np.empty(p)
     foot_px = np.empty(p)
@@ -1407,9 +1415,9 @@ def place_tracks(
         dt[u] = (t_us - root_us[k]) * 1e-6
         skipped[u] = root_outliers[k]
         fresh[u] = not has_root[k] or not on_floor
-    log_d, sd_log, ls, vs = feet_distances(positions, feet, foot_joints, foot_heights,
-                                           use_plane, up, camera_height, box_h, foot_px, ls,
-                                           vs, fy, contact_sigma)  # fmt: skip
+    log_d, sd_log, ls, vs, ratio = feet_distances(positions, feet, foot_joints, foot_heights,
+                                                  use_plane, up, camera_height, box_h,
+                                                  foot_px, ls, vs, fy, contact_sigma)  # fmt: skip
     root_w, x, cov, outlier = floor_roots(positions, log_d, sd_log, foot_px, fx, rot,
                                           camera_height, x, cov, dt, skipped, fresh,
                                           accel_sigma, gate, max_outliers, manoeuvre_s,
@@ -1421,7 +1429,7 @@ def place_tracks(
         size[u] = math.exp(ls[u])
         root_x[k], root_cov[k], root_us[k], has_root[k] = x[u], cov[u], t_us, True
         root_outliers[k] = root_outliers[k] + 1 if outlier[u] else 0
-    return size, root_w, x, cov, outlier
+    return size, root_w, x, cov, outlier, ratio
 
 
 @nb.njit(cache=True, nogil=True)

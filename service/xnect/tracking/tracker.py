@@ -16,6 +16,7 @@ one by one).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -106,7 +107,12 @@ class TrackerOptions:
     (bone lengths from the 3D prediction), before any floor evidence; size_drift: its
     per-frame drift. foot_sigma_px / foot_sigma_rel: pixel noise of the planted foot (plus
     that share of the person's box height); contact_sigma: metres the planted foot's height
-    varies (heel, toe, lift)."""
+    varies (heel, toe, lift).
+    off_floor_ratio / off_floor_frames: with the floor found, a body whose planted foot's ray
+    meets the floor nearer than off_floor_ratio of its fitted distance is less than that
+    share of a person's size standing there (vtest.avi's camera tripod 0.31–0.37, its people
+    0.84–1.64): a track reported before is held back after off_floor_frames such frames in a row,
+    one never reported from its first (until a frame fits the floor again)."""
 
     weights: FitWeights = field(default_factory=FitWeights)
     match: MatchWeights = field(default_factory=MatchWeights)
@@ -147,16 +153,18 @@ class TrackerOptions:
     foot_sigma_px: float = 2.0
     foot_sigma_rel: float = 0.03
     contact_sigma: float = 0.05
+    off_floor_ratio: float = 0.5
+    off_floor_frames: int = 10
 
     def __post_init__(self) -> None:
         for name in ("retention_s", "coast_s", "appearance_refresh_s", "reid_max_appearance",
                      "reid_max_cost", "reid_pose_2d", "reid_gate_2d", "reid_gate_growth",
-                     "recovery_rms"):  # fmt: skip
+                     "recovery_rms", "off_floor_ratio"):  # fmt: skip
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerOptions.{name}: expected a finite value >= 0, got {v}")
         for name in ("min_hits", "bone_frames", "fit_iterations", "recovery_frames",
-                     "appearance_frames"):  # fmt: skip
+                     "appearance_frames", "off_floor_frames"):  # fmt: skip
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerOptions.{name}: expected an integer >= 1, got {v!r}")
@@ -316,6 +324,9 @@ _FIELDS: dict[str, tuple[tuple[int, ...], type, float | None]] = {
     "log_size": ((), np.float64, 0.0),
     "has_size": ((), np.bool_, False),
     "size_var": ((), np.float64, 0.0),
+    # Too small for the floor it stands on: frames in a row (``TrackerOptions.off_floor_*``).
+    "off_floor": ((), np.int64, 0),
+    "shown": ((), np.bool_, False),  # reported at least once
 }
 
 
@@ -410,7 +421,8 @@ class Tracker:
     ) -> list[TrackedPerson]:
         """frame_bgr: (H, W, 3) uint8 BGR (for appearance); poses: this frame's detections;
         timestamp_us: capture time (µs, increasing). Returns the active tracks seen in this
-        frame, ordered by id."""
+        frame, ordered by id, less those too small for the floor they stand on
+        (``TrackerOptions.off_floor_*``)."""
         if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
             raise ValueError(
                 f"frame_bgr: expected a (H, W, 3) uint8 BGR image, got {frame_bgr.shape} "
@@ -615,6 +627,7 @@ class Tracker:
                                      opt.inferred_confidence)  # fmt: skip
         dofs = theta.copy()
         dofs[:, 0:3] = placed.camera[:, 0]
+        tk.shown[rows[~placed.hidden]] = True
         return [
             TrackedPerson(
                 id=int(tk.id[r]),
@@ -636,6 +649,7 @@ class Tracker:
                 root_sd=float(placed.root_sd[i]),
             )
             for i, r in enumerate(rows)
+            if not placed.hidden[i]
         ]
 
     def _place(
@@ -667,7 +681,7 @@ class Tracker:
         # filtered on the floor (``roots.py``; new or re-initialised tracks, and every track
         # without floor placement, start at their measurement): in place on the tracks.
         rot, ro = plane.world_rotation, opt.roots
-        size, root_w, x, cov, outlier = kernels.place_tracks(
+        size, root_w, x, cov, outlier, ratio = kernels.place_tracks(
             rows, positions, feet, FOOT_JOINTS, FOOT_HEIGHTS,
             opt.place_on_floor and self._floor.found, plane.up, plane.camera_height, rot,
             self.camera.fx, self.camera.fy, tk.box, tk.has_size, tk.log_size, tk.size_var,
@@ -686,14 +700,24 @@ class Tracker:
             positions, size, x, height, rot, plane.camera_height, plane.world_quaternion,
             root_rotations, cov, outlier, ro.uncertain_m,
         )  # fmt: skip
-        return _Placed(plane, camera, world, world_q, size, state, sd)
+        # Too small for the floor it stands on (``TrackerOptions.off_floor_*``): frames in a
+        # row, counted where the foot's ray meets the floor.
+        with np.errstate(invalid="ignore"):
+            small = ratio < math.log(opt.off_floor_ratio)
+        run = np.where(
+            small, tk.off_floor[rows] + 1, np.where(np.isnan(ratio), tk.off_floor[rows], 0)
+        )
+        tk.off_floor[rows] = run
+        hidden = run >= np.where(tk.shown[rows], opt.off_floor_frames, 1)
+        return _Placed(plane, camera, world, world_q, size, state, sd, hidden)
 
 
 @dataclass(frozen=True)
 class _Placed:
     """Placement of P people: plane (the floor used); camera / world (P, J, 3) metres;
     world_rotation (P, 4) the roots' world rotations (quaternions x, y, z, w); size (P,)
-    factor on the fitted size; root_state (P,) int; root_sd (P,) metres."""
+    factor on the fitted size; root_state (P,) int; root_sd (P,) metres; hidden (P,) bool:
+    too small for the floor to be reported."""
 
     plane: GroundPlane
     camera: np.ndarray
@@ -702,6 +726,7 @@ class _Placed:
     size: np.ndarray
     root_state: np.ndarray
     root_sd: np.ndarray
+    hidden: np.ndarray
 
 
 def warm_up(frames: int = 3) -> None:
