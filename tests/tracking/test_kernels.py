@@ -424,3 +424,49 @@ def test_joint_states_match_numpy() -> None:
     conf, fin3 = rng.random((5, J)), rng.random((5, J)) > 0.5
     want = np.where(conf >= 0.5, 2, np.where((conf >= 0.2) | fin3, 1, 0))
     np.testing.assert_array_equal(kernels.joint_states(conf, fin3, 0.5, 0.2), want)
+
+
+def test_the_floor_fit_finds_scipys_robust_least_squares_solution() -> None:
+    """``kernels.floor_fit`` against scipy's ``least_squares`` (soft-L1, the bounds) on the
+    same residuals written out in numpy: feet of 12 people of wrong sizes seen by a camera
+    2.5 m up pitched 20°, with outliers; the same plane within 1e-3 of its sd, the same
+    Gauss-Newton matrix."""
+    import math
+
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(7)
+    truth = GroundPlane(2.5, math.radians(20), math.radians(2))
+    n, k = 600, 12
+    people = rng.integers(0, k, n)
+    world = np.c_[rng.uniform(-4, 4, n), np.full(n, 0.08), rng.uniform(3, 15, n)]
+    rot, cam = truth.world_rotation, truth.camera_position
+    points = (world - cam) @ rot * rng.uniform(0.85, 1.15, k)[people][:, None]  # sizes wrong
+    points *= np.exp(rng.normal(0, 0.03, n))[:, None]
+    points[:30] *= rng.uniform(0.5, 1.5, (30, 1))  # outliers
+    offsets = np.full(n, 0.08)
+    dist = np.linalg.norm(points, axis=1)
+    rays, log_dist = points / dist[:, None], np.log(dist)
+    _, person = np.unique(people, return_inverse=True)
+    count = np.bincount(person).astype(np.float64)
+    ridge, prior, prior_sd = 0.25, np.array([0.0, 0.0, 1.5]), np.array([0.52, 0.087, 2.0])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        cp, sp, cr, sr = np.cos(x[0]), np.sin(x[0]), np.cos(x[1]), np.sin(x[1])
+        below = np.maximum(-(rays @ np.array([cp * sr, -cp * cr, -sp])), 1e-3)
+        r = log_dist - np.log(np.maximum(x[2] - offsets, 1e-3) / below)
+        size = np.bincount(person, weights=r) / (count + ridge)
+        return np.concatenate([(r - size[person]) / 0.05, size / 0.1, (x - prior) / prior_sd])
+
+    lim = math.pi / 2 - 1e-3
+    lo, hi = np.array([-lim, -lim, 0.05]), np.array([lim, lim, 50.0])
+    x0 = np.array([0.3, 0.0, 2.0])  # a previous estimate (``fit_floor``'s start)
+    want = least_squares(residuals, x0, loss="soft_l1", f_scale=2.0, ftol=1e-5, xtol=1e-5,
+                         bounds=(lo, hi))  # fmt: skip
+    x, jtj, fun = kernels.floor_fit(x0, lo, hi, rays, log_dist, offsets, person, count, ridge,
+                                    0.05, 0.1, prior, prior_sd, 2.0, 1e-5, 1e-5, 100)  # fmt: skip
+    sd = np.sqrt(np.diag(np.linalg.inv(want.jac.T @ want.jac)))
+    assert np.all(np.abs(x - want.x) < 1e-3 * sd), (x, want.x, sd)
+    np.testing.assert_allclose(jtj, want.jac.T @ want.jac, rtol=1e-3)
+    np.testing.assert_allclose(fun, residuals(x), rtol=1e-12, atol=1e-12)
+    assert abs(x[0] - truth.pitch) < math.radians(1.5) and abs(x[2] / 2.5 - 1) < 0.05

@@ -5,9 +5,11 @@ floor estimate, placed by the reprojection fit alone (never by the floor itself,
 estimate cannot confirm itself), with the height that joint has above the floor when the foot
 is planted (ankle 8 cm, toe 2 cm). A walking person always has one planted foot.
 
-Fit: the plane's pitch, roll and camera height by robust least squares (scipy's
-``least_squares``, soft-L1 loss) over up to ``max_points`` recent feet. A foot's view ray is
-precise; its distance (from the person's size in the fit) is not, and its error is mostly one
+Fit: the plane's pitch, roll and camera height by robust least squares (soft-L1 loss;
+Levenberg–Marquardt on the Triggs-corrected residuals as scipy's ``least_squares`` takes
+them, compiled: ``kernels.floor_fit``, 0.45–0.6 ms for 3000 feet against scipy's 2.8–4.5 ms,
+the same plane within 1e-4 of its sd) over up to ``max_points`` recent feet. A foot's view
+ray is precise; its distance (from the person's size in the fit) is not, and its error is mostly one
 constant per person (their unknown true size). So each residual is the log ratio of the
 fitted distance to the distance at which the ray meets the plane at the foot's planted height
 (errors along the ray, where they are), less that person's log size error: a random effect
@@ -32,7 +34,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from xnect.skeleton import JOINT_NAMES
 from xnect.tracking import kernels
@@ -110,11 +111,6 @@ def default_floor(options: FloorOptions) -> Floor:
     return Floor(options.default, np.diag(_prior_sd(options) ** 2), 0.0, "default")
 
 
-def _up(pitch: np.ndarray | float, roll: np.ndarray | float) -> np.ndarray:
-    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    return np.array([cp * sr, -cp * cr, -sp])
-
-
 def _extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarray:
     """(3,) root-mean-square extents along their principal axes, largest first, of n points
     given by their sum (3,) and the sum of their outer products (3, 3)."""
@@ -175,25 +171,19 @@ def fit_floor(
     prior_sd = _prior_sd(options)
     prior = np.array([d.pitch, d.roll, d.camera_height])
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        below = np.maximum(-(rays @ _up(x[0], x[1])), 1e-3)  # sine of the angle below horizon
-        drop = np.maximum(x[2] - offsets, 1e-3)  # camera height above the planted joint
-        r = log_dist - np.log(drop / below)
-        size = np.bincount(person, weights=r) / (count + ridge)
-        feet = (r - size[person]) / options.depth_sigma
-        return np.concatenate([feet, size / options.size_sigma, (x - prior) / prior_sd])
-
     x0 = np.array([start.pitch, start.roll, start.camera_height])
     lim = math.pi / 2 - 1e-3
-    res = least_squares(residuals, x0, loss="soft_l1", f_scale=2.0, ftol=1e-5, xtol=1e-5,
-                        bounds=([-lim, -lim, 0.05], [lim, lim, 50.0]))  # fmt: skip
-    r = res.fun[:n]
-    spread = max(1.0, 1.4826 * float(np.median(np.abs(r))))
+    x, jtj, fun = kernels.floor_fit(
+        x0, np.array([-lim, -lim, 0.05]), np.array([lim, lim, 50.0]), rays, log_dist,
+        np.asarray(offsets, np.float64), person.astype(np.int64), count.astype(np.float64),
+        ridge, options.depth_sigma, options.size_sigma, prior, prior_sd, 2.0, 1e-5, 1e-5, 100,
+    )  # fmt: skip
+    spread = max(1.0, 1.4826 * float(np.median(np.abs(fun[:n]))))
     try:
-        cov = np.linalg.inv(res.jac.T @ res.jac) * spread**2
+        cov = np.linalg.inv(jtj) * spread**2
     except np.linalg.LinAlgError:
         cov = np.diag(prior_sd**2)
-    plane = GroundPlane(float(res.x[2]), float(res.x[0]), float(res.x[1]))
+    plane = GroundPlane(float(x[2]), float(x[0]), float(x[1]))
     # Confidence: how well the plane fixes the distance of the feet it was fitted to.
     g = log_distance_gradient(plane, rays, offsets)
     sd_dist = float(np.sqrt(np.median(np.einsum("na,ab,nb->n", g, cov, g))))

@@ -1537,3 +1537,128 @@ def joint_states(
             c = confidence[i, j]
             out[i, j] = 2 if c >= tracked else (1 if c >= inferred or finite_3d[i, j] else 0)
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _floor_residuals(
+    x: np.ndarray, rays: np.ndarray, log_dist: np.ndarray, offsets: np.ndarray,
+    person: np.ndarray, count: np.ndarray, ridge: float, depth_sigma: float, size_sigma: float,
+    prior: np.ndarray, prior_sd: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The floor fit's residuals (N + K + 3,) and their Jacobian (N + K + 3, 3) at x (pitch,
+    roll, camera height) (``floor.fit_floor``: per foot its log distance against the plane's
+    along its ray less its person's profiled log size error, over depth_sigma; per person that
+    error over size_sigma; the priors)."""
+    n, k = rays.shape[0], count.shape[0]
+    cp, sp, cr, sr = math.cos(x[0]), math.sin(x[0]), math.cos(x[1]), math.sin(x[1])
+    up = (cp * sr, -cp * cr, -sp)
+    d_pitch = (-sp * sr, sp * cr, -cp)
+    d_roll = (cp * cr, cp * sr, 0.0)
+    r = np.empty(n)
+    jr = np.zeros((n, 3))
+    for i in range(n):
+        b = -(rays[i, 0] * up[0] + rays[i, 1] * up[1] + rays[i, 2] * up[2])
+        below = max(b, 1e-3)  # sine of the angle below the horizon
+        drop = max(x[2] - offsets[i], 1e-3)  # camera height above the planted joint
+        r[i] = log_dist[i] - math.log(drop) + math.log(below)
+        if b > 1e-3:
+            jr[i, 0] = -(rays[i, 0] * d_pitch[0] + rays[i, 1] * d_pitch[1]
+                         + rays[i, 2] * d_pitch[2]) / below  # fmt: skip
+            jr[i, 1] = -(rays[i, 0] * d_roll[0] + rays[i, 1] * d_roll[1]) / below
+        if x[2] - offsets[i] > 1e-3:
+            jr[i, 2] = -1.0 / drop
+    size = np.zeros(k)
+    js = np.zeros((k, 3))
+    for i in range(n):
+        size[person[i]] += r[i]
+        for a in range(3):
+            js[person[i], a] += jr[i, a]
+    for q in range(k):
+        size[q] /= count[q] + ridge
+        for a in range(3):
+            js[q, a] /= count[q] + ridge
+    f = np.empty(n + k + 3)
+    jac = np.zeros((n + k + 3, 3))
+    for i in range(n):
+        f[i] = (r[i] - size[person[i]]) / depth_sigma
+        for a in range(3):
+            jac[i, a] = (jr[i, a] - js[person[i], a]) / depth_sigma
+    for q in range(k):
+        f[n + q] = size[q] / size_sigma
+        for a in range(3):
+            jac[n + q, a] = js[q, a] / size_sigma
+    for a in range(3):
+        f[n + k + a] = (x[a] - prior[a]) / prior_sd[a]
+        jac[n + k + a, a] = 1.0 / prior_sd[a]
+    return f, jac
+
+
+@nb.njit(cache=True, nogil=True)
+def _soft_l1(
+    f: np.ndarray, jac: np.ndarray, f_scale: float
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The soft-L1 cost ½ Σ C² ρ((f / C)²), ρ(z) = 2(√(1 + z) − 1), of residuals f (M,) with
+    Jacobian jac (M, 3) and C = f_scale, and the Gauss-Newton system of its Triggs-corrected
+    residuals (as scipy's ``least_squares`` scales them): JᵀJ (3, 3) and Jᵀf (3,)."""
+    cost = 0.0
+    system = np.zeros((3, 4))
+    c2 = f_scale * f_scale
+    for i in range(f.shape[0]):
+        z = f[i] * f[i] / c2
+        s = math.sqrt(1.0 + z)
+        cost += c2 * (s - 1.0)
+        d1 = 1.0 / s
+        d2 = -0.5 / (s * s * s) / c2
+        w = max(d1 + 2.0 * d2 * f[i] * f[i], 1e-15)
+        sw = math.sqrt(w)
+        fs = f[i] * d1 / sw
+        for a in range(3):
+            ja = jac[i, a] * sw
+            system[a, 3] += ja * fs
+            for b in range(3):
+                system[a, b] += ja * jac[i, b] * sw
+    return cost, system[:, :3], system[:, 3]
+
+
+@nb.njit(cache=True, nogil=True)
+def floor_fit(
+    x0: np.ndarray, lower: np.ndarray, upper: np.ndarray, rays: np.ndarray,
+    log_dist: np.ndarray, offsets: np.ndarray, person: np.ndarray, count: np.ndarray,
+    ridge: float, depth_sigma: float, size_sigma: float, prior: np.ndarray,
+    prior_sd: np.ndarray, f_scale: float, ftol: float, xtol: float, max_iter: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """``floor.fit_floor``'s robust least squares from x0 (pitch, roll, camera height) within
+    bounds lower / upper (3,): Levenberg–Marquardt on the soft-L1 cost (``_soft_l1``), a step
+    taken when it lowers the cost, until the cost falls by less than ftol of itself or the
+    step is under xtol × (xtol + |x|). Returns x (3,), the Triggs-corrected JᵀJ (3, 3) at x
+    (scipy's ``res.jac.T @ res.jac``) and the residuals (N + K + 3,) at x."""
+    x = x0.copy()
+    for a in range(3):
+        x[a] = min(max(x[a], lower[a]), upper[a])
+    f, jac = _floor_residuals(x, rays, log_dist, offsets, person, count, ridge, depth_sigma,
+                              size_sigma, prior, prior_sd)  # fmt: skip
+    cost, jtj, jtf = _soft_l1(f, jac, f_scale)
+    lam = 1e-3
+    for _ in range(max_iter):
+        a_damped = jtj.copy()
+        for a in range(3):
+            a_damped[a, a] += lam * max(jtj[a, a], 1e-12)
+        step = np.linalg.solve(a_damped, -jtf)
+        x_new = x + step
+        for a in range(3):
+            x_new[a] = min(max(x_new[a], lower[a]), upper[a])
+        f_new, jac_new = _floor_residuals(x_new, rays, log_dist, offsets, person, count, ridge,
+                                          depth_sigma, size_sigma, prior, prior_sd)  # fmt: skip
+        cost_new, jtj_new, jtf_new = _soft_l1(f_new, jac_new, f_scale)
+        moved = math.sqrt(((x_new - x) ** 2).sum())
+        if cost_new < cost:
+            drop = cost - cost_new
+            x, f, cost, jtj, jtf = x_new, f_new, cost_new, jtj_new, jtf_new
+            lam = max(lam / 3.0, 1e-9)
+            if drop < ftol * cost or moved < xtol * (xtol + math.sqrt((x**2).sum())):
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e9 or moved < xtol * (xtol + math.sqrt((x**2).sum())):
+                break
+    return x, jtj, f

@@ -40,6 +40,7 @@ from xnect.tracking.floor import (
     Floor,
     FloorEstimator,
     FloorOptions,
+    fit_floor,
     planted_feet,
 )
 from xnect.tracking.identity import (
@@ -754,5 +755,8 @@ def warm_up(frames: int = 3) -> None:
             height=height,
         )
         tracker.update(image, poses, 1 + i * 33_333)
-    # The floor's area check, first asked once a stream holds enough feet.
+    # The floor's area check and fit, first run once a stream holds enough feet: 24 feet on a
+    # 4 × 6 grid 1.5 m below a level camera.
     kernels.principal_extents(np.zeros(3), np.eye(3), 1)
+    grid = np.stack(np.meshgrid(np.arange(4.0) - 1.5, [1.42], 3.0 + np.arange(6.0)), -1)
+    fit_floor(grid.reshape(-1, 3), np.full(24, 0.08), np.arange(24) % 3, TrackerOptions().floor)
