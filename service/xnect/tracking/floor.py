@@ -43,6 +43,7 @@ FOOT_JOINTS = np.array(
     [JOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle", "left_toe", "right_toe")]
 )
 FOOT_HEIGHTS = np.array([0.08, 0.08, 0.02, 0.02])  # metres above the floor, foot planted
+_ANKLES = FOOT_JOINTS[:2]
 
 FloorSource = Literal["default", "estimated", "given"]
 
@@ -231,11 +232,36 @@ class FloorEstimator:
         kernels.ring_add(self._points, self._offsets, self._people, self._sum, self._outer,
                          self._count, np.asarray(feet, np.float64),
                          np.asarray(heights, np.float64), np.asarray(people, np.int64))  # fmt: skip
-        self._count += len(feet)
+        self._added(len(feet))
+
+    def add_people(
+        self, positions: np.ndarray, seen: np.ndarray, ids: np.ndarray, tracked: float
+    ) -> np.ndarray:
+        """``add`` from this frame's fitted people (P, J, 3) camera frame: the planted foot of
+        each one whose two ankles have confidence seen (P, J) ≥ tracked, with their ids (P,),
+        in one compiled step (``kernels.floor_evidence``). Returns every person's planted
+        foot over the floor as it was before this frame (P,) (an index into FOOT_JOINTS)."""
+        self._frames += 1
+        plane = self.floor.plane
+        if self.given is not None:
+            feet, _ = kernels.planted_feet(positions, FOOT_JOINTS, FOOT_HEIGHTS, plane.up,
+                                           plane.camera_height)  # fmt: skip
+            return feet
+        feet, n = kernels.floor_evidence(
+            positions, seen, _ANKLES, tracked, FOOT_JOINTS, FOOT_HEIGHTS, plane.up,
+            plane.camera_height, ids, self._points, self._offsets, self._people, self._sum,
+            self._outer, self._count,
+        )  # fmt: skip
+        self._added(n)
+        return feet
+
+    def _added(self, n: int) -> None:
+        """n feet went into the ring this frame: refit if due."""
+        self._count += n
         self._since_fit += 1
-        self._new += len(feet)
+        self._new += n
         o = self.options
-        held = min(self._count, m)
+        held = min(self._count, o.max_points)
         due = self._since_fit >= o.refit_every and self._new >= o.refit_share * held
         if due and self._count >= o.min_points and _covers_an_area(self._sum, self._outer, held):
             last = self.floor.plane if self.floor.source == "estimated" else None

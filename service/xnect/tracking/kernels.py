@@ -1662,3 +1662,92 @@ def floor_fit(
             if lam > 1e9 or moved < xtol * (xtol + math.sqrt((x**2).sum())):
                 break
     return x, jtj, f
+
+
+@nb.njit(cache=True, nogil=True)
+def floor_evidence(
+    positions: np.ndarray, conf: np.ndarray, ankles: np.ndarray, tracked: float,
+    foot_joints: np.ndarray, foot_heights: np.ndarray, up: np.ndarray, height: float,
+    ids: np.ndarray, points: np.ndarray, offsets: np.ndarray, people: np.ndarray,
+    total: np.ndarray, outer: np.ndarray, count: int,
+) -> tuple[np.ndarray, int]:  # fmt: skip
+    """``Tracker._place``'s floor evidence: each person's planted foot over the current
+    floor (``planted_feet``; positions (P, J, 3) camera frame), and, of the people whose
+    ankles (2,) both have conf (P, J) ≥ tracked, that foot, its planted height and their id
+    (ids (P,)) into the floor's ring (``ring_add``, the last M of them where more). Returns
+    the planted feet (P,) (indices into foot_joints) and how many feet went in."""
+    feet, _ = planted_feet(positions, foot_joints, foot_heights, up, height)
+    p = positions.shape[0]
+    seen = np.zeros(p, np.bool_)
+    for i in range(p):
+        seen[i] = conf[i, ankles[0]] >= tracked and conf[i, ankles[1]] >= tracked
+    n = min(int(seen.sum()), points.shape[0])
+    q = np.empty((n, 3))
+    c = np.empty(n)
+    who = np.empty(n, np.int64)
+    skip = int(seen.sum()) - n  # the first of them, when more than the ring holds
+    u = 0
+    for i in range(p):
+        if seen[i]:
+            if skip > 0:
+                skip -= 1
+                continue
+            q[u] = positions[i, foot_joints[feet[i]]]
+            c[u], who[u] = foot_heights[feet[i]], ids[i]
+            u += 1
+    ring_add(points, offsets, people, total, outer, count, q, c, who)
+    return feet, n
+
+
+@nb.njit(cache=True, nogil=True)
+def place_frame(
+    rows: np.ndarray, positions: np.ndarray, root_q: np.ndarray, feet: np.ndarray,
+    foot_joints: np.ndarray, foot_heights: np.ndarray, use_plane: bool, up: np.ndarray,
+    camera_height: float, rot: np.ndarray, world_q: np.ndarray, fx: float, fy: float,
+    t_us: int, on_floor: bool, settings: np.ndarray, box: np.ndarray, has_size: np.ndarray,
+    log_size: np.ndarray, size_var: np.ndarray, has_root: np.ndarray, root_x: np.ndarray,
+    root_cov: np.ndarray, root_us: np.ndarray, root_outliers: np.ndarray,
+    off_floor: np.ndarray, shown: np.ndarray, h_x: np.ndarray, h_dx: np.ndarray,
+    h_t: np.ndarray, h_dt: np.ndarray, h_started: np.ndarray,
+) -> tuple[np.ndarray, ...]:  # fmt: skip
+    """``Tracker._place`` after the floor's evidence, for the tracks at rows (P,), in place
+    on the track table: distance from the feet and the root filter (``place_tracks``), the
+    root's height above the floor by its 1€ bank (h_x … h_started, ``one_euro_rows``; the
+    unfiltered height where not on_floor), both frames (``floor_frames``), and the count of
+    frames in a row too small for the floor (off_floor; ``TrackerOptions.off_floor_*``:
+    reported rows stay shown until that count reaches its frames, new ones hide from the
+    first); a row not hidden is marked shown. settings (16,): size_sigma, size_drift,
+    foot_sigma_px, foot_sigma_rel, contact_sigma, accel_sigma, gate, max_outliers,
+    manoeuvre_s, initial_speed_sigma, uncertain_m, log off_floor_ratio, off_floor_frames,
+    and the height 1€'s min_cutoff, beta, d_cutoff (``tracker._place_settings``). Returns
+    the world and camera joints (P, J, 3), the roots' world rotations (P, 4), the floor
+    position's sd (P,), the root states (P,) int8, the size factors (P,) and hidden (P,)."""
+    s = settings
+    size, root_w, x, cov, outlier, ratio = place_tracks(
+        rows, positions, feet, foot_joints, foot_heights, use_plane, up, camera_height, rot, fx,
+        fy, box, has_size, log_size, size_var, has_root, root_x, root_cov, root_us,
+        root_outliers, t_us, on_floor, s[0], s[1], s[2], s[3], s[4], s[5], s[6], int(s[7]),
+        s[8], s[9],
+    )  # fmt: skip
+    p = rows.shape[0]
+    height = np.empty(p)
+    if on_floor:
+        filtered = one_euro_rows(rows, root_w[:, 1:2].copy(), t_us * 1e-6, h_x, h_dx, h_t, h_dt,
+                                 h_started, s[13], s[14], s[15])  # fmt: skip
+        height[:] = filtered[:, 0]
+    else:
+        height[:] = root_w[:, 1]
+    world, camera, quat, sd, state = floor_frames(positions, size, x, height, rot,
+                                                  camera_height, world_q, root_q, cov, outlier,
+                                                  s[10])  # fmt: skip
+    hidden = np.zeros(p, np.bool_)
+    for u in range(p):
+        k = rows[u]
+        if ratio[u] < s[11]:
+            off_floor[k] += 1
+        elif math.isfinite(ratio[u]):
+            off_floor[k] = 0
+        hidden[u] = off_floor[k] >= (s[12] if shown[k] else 1)
+        if not hidden[u]:
+            shown[k] = True
+    return world, camera, quat, sd, state, size, hidden

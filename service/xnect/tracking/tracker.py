@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xnect.pipeline.types import FramePoses, StageTimings
-from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+from xnect.skeleton import NUM_JOINTS, PARENTS
 from xnect.tracking import kernels
 from xnect.tracking.camera import Camera, GroundPlane
 from xnect.tracking.fitting import (
@@ -69,7 +69,6 @@ _REST_UNIT = bone_offsets(np.ones((1, NUM_JOINTS)))[0]  # (J, 3) the rest bones'
 _FIT_FIELDS = ("bone_sum", "bone_count", "finite_3d", "in_3d", "in_2d", "conf", "scale", "theta",
                "theta_prev", "has_prev")  # fmt: skip
 _POSE_FIELDS = ("bone_sum", "bone_count", "scale", "theta")
-_ANKLES = np.array([JOINT_NAMES.index("left_ankle"), JOINT_NAMES.index("right_ankle")])
 _ROOT_TRACKED = 2  # root_state: 2 tracked, 1 uncertain (kernels.floor_frames)
 
 
@@ -391,6 +390,7 @@ class Tracker:
     def reset(self) -> None:
         """Forget every track and the floor evidence; ids start again from 1."""
         self._floor = FloorEstimator(self.options.floor, self.camera.ground)
+        self._place_settings = _place_settings(self.options)
         self._tracks = _Tracks(self.options)
         self._next_id = 1
         self._frames = 0
@@ -628,7 +628,6 @@ class Tracker:
                                      opt.inferred_confidence)  # fmt: skip
         dofs = theta.copy()
         dofs[:, 0:3] = placed.camera[:, 0]
-        tk.shown[rows[~placed.hidden]] = True
         return [
             TrackedPerson(
                 id=int(tk.id[r]),
@@ -664,53 +663,44 @@ class Tracker:
         """Place the fitted people (the tracks at rows; positions (P, J, 3), camera frame,
         from the reprojection fit, with their roots' rotations (P, 4) quaternions x, y, z, w;
         conf (P, J) their joints' confidence this frame) on the
-        floor: feed the floor estimate with their planted feet, take each person's distance
-        from its planted foot where the floor is known and filter the root on the floor
-        (``kernels.place_tracks``), and express everything in both frames
-        (``kernels.floor_frames``)."""
+        floor: feed the floor estimate with their planted feet
+        (``FloorEstimator.add_people``), then in one compiled step (``kernels.place_frame``)
+        take each person's distance from its planted foot where the floor is known, filter
+        the root on the floor, express everything in both frames, and hold back what is too
+        small for the floor."""
         opt, tk = self.options, self._tracks
         # Floor evidence: the fit's own planted feet of people whose ankles are seen.
-        seen = np.flatnonzero(conf[:, _ANKLES].min(axis=1) >= opt.tracked_confidence)
         before = self._floor.floor.plane
-        feet, _ = planted_feet(positions, before)
-        self._floor.add(positions[seen, FOOT_JOINTS[feet[seen]]], FOOT_HEIGHTS[feet[seen]],
-                        tk.id[rows[seen]])  # fmt: skip
+        feet = self._floor.add_people(positions, conf, tk.id[rows], opt.tracked_confidence)
         plane = self._floor.floor.plane
         if plane is not before:  # refitted this frame: the planted feet over the new plane
             feet, _ = planted_feet(positions, plane)
         # Distance from the feet (where the floor is found), the learnt size, and the root
         # filtered on the floor (``roots.py``; new or re-initialised tracks, and every track
-        # without floor placement, start at their measurement): in place on the tracks.
-        rot, ro = plane.world_rotation, opt.roots
-        size, root_w, x, cov, outlier, ratio = kernels.place_tracks(
-            rows, positions, feet, FOOT_JOINTS, FOOT_HEIGHTS,
-            opt.place_on_floor and self._floor.found, plane.up, plane.camera_height, rot,
-            self.camera.fx, self.camera.fy, tk.box, tk.has_size, tk.log_size, tk.size_var,
-            tk.has_root, tk.root_x, tk.root_cov, tk.root_us, tk.root_outliers, t_us,
-            opt.place_on_floor, opt.size_sigma, opt.size_drift, opt.foot_sigma_px,
-            opt.foot_sigma_rel, opt.contact_sigma, ro.accel_sigma, ro.gate, ro.max_outliers,
-            ro.manoeuvre_s, ro.initial_speed_sigma,
+        # without floor placement, start at their measurement), its height, both frames, and
+        # whether it is too small for the floor: in place on the tracks.
+        fh = tk.f_height
+        world, camera, world_q, sd, state, size, hidden = kernels.place_frame(
+            rows, positions, root_rotations, feet, FOOT_JOINTS, FOOT_HEIGHTS,
+            opt.place_on_floor and self._floor.found, plane.up, plane.camera_height,
+            plane.world_rotation, plane.world_quaternion, self.camera.fx, self.camera.fy, t_us,
+            opt.place_on_floor, self._place_settings, tk.box, tk.has_size, tk.log_size,
+            tk.size_var, tk.has_root, tk.root_x, tk.root_cov, tk.root_us, tk.root_outliers,
+            tk.off_floor, tk.shown, fh.x, fh.dx, fh.t, fh.dt, fh.started,
         )  # fmt: skip
-        if opt.place_on_floor:
-            height = tk.f_height.step(rows, root_w[:, 1:2], t_us * 1e-6)[:, 0]
-        else:
-            height = root_w[:, 1]
-        # The roots' world rotation: the camera-to-world rotation after the camera-relative
-        # root.
-        world, camera, world_q, sd, state = kernels.floor_frames(
-            positions, size, x, height, rot, plane.camera_height, plane.world_quaternion,
-            root_rotations, cov, outlier, ro.uncertain_m,
-        )  # fmt: skip
-        # Too small for the floor it stands on (``TrackerOptions.off_floor_*``): frames in a
-        # row, counted where the foot's ray meets the floor.
-        with np.errstate(invalid="ignore"):
-            small = ratio < math.log(opt.off_floor_ratio)
-        run = np.where(
-            small, tk.off_floor[rows] + 1, np.where(np.isnan(ratio), tk.off_floor[rows], 0)
-        )
-        tk.off_floor[rows] = run
-        hidden = run >= np.where(tk.shown[rows], opt.off_floor_frames, 1)
         return _Placed(plane, camera, world, world_q, size, state, sd, hidden)
+
+
+def _place_settings(opt: TrackerOptions) -> np.ndarray:
+    """The placement's settings in ``kernels.place_frame``'s order (16,)."""
+    ro, h = opt.roots, opt.root_height
+    return np.array([
+        opt.size_sigma, opt.size_drift, opt.foot_sigma_px, opt.foot_sigma_rel,
+        opt.contact_sigma, ro.accel_sigma, ro.gate, ro.max_outliers, ro.manoeuvre_s,
+        ro.initial_speed_sigma, ro.uncertain_m,
+        math.log(opt.off_floor_ratio) if opt.off_floor_ratio > 0 else -math.inf,
+        opt.off_floor_frames, h.min_cutoff, h.beta, h.d_cutoff,
+    ], np.float64)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -759,4 +749,6 @@ def warm_up(frames: int = 3) -> None:
     # 4 × 6 grid 1.5 m below a level camera.
     kernels.principal_extents(np.zeros(3), np.eye(3), 1)
     grid = np.stack(np.meshgrid(np.arange(4.0) - 1.5, [1.42], 3.0 + np.arange(6.0)), -1)
-    fit_floor(grid.reshape(-1, 3), np.full(24, 0.08), np.arange(24) % 3, TrackerOptions().floor)
+    floor = fit_floor(grid.reshape(-1, 3), np.full(24, 0.08), np.arange(24) % 3,
+                      TrackerOptions().floor)  # fmt: skip
+    planted_feet(np.ascontiguousarray(pos, np.float64), floor.plane)  # after a refit
