@@ -276,10 +276,18 @@ def test_warm_start_matches_the_closed_form_translation() -> None:
 def test_principal_extents_match_numpy() -> None:
     from xnect.tracking.floor import _extents
 
-    pts = np.random.default_rng(9).normal(0, 1, (200, 3)) * [3.0, 1.0, 0.01]
-    cov = np.cov(pts.T, bias=True)
-    want = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0, None))
-    np.testing.assert_allclose(_extents(pts.sum(axis=0), pts.T @ pts, 200), want, atol=1e-9)
+    rng = np.random.default_rng(9)
+    spread = rng.normal(0, 1, (200, 3)) * [3.0, 1.0, 0.01]  # feet on a floor
+    turn = np.linalg.qr(rng.normal(0, 1, (3, 3)))[0]
+    line = np.outer(rng.uniform(0, 5, 200), [0.6, 0.0, 0.8]) + [1.0, 1.5, 4.0]  # one walker
+    for pts in (spread, spread @ turn.T + [0.5, 1.4, 6.0], line, np.ones((200, 3)),
+                rng.normal(0, 1, (200, 3)) * [0.0, 2.0, 1.0]):  # fmt: skip
+        cov = np.cov(pts.T, bias=True)
+        want = np.sqrt(np.clip(np.linalg.eigvalsh(cov)[::-1], 0, None))
+        got = _extents(pts.sum(axis=0), pts.T @ pts, 200)
+        # The closed form loses precision where two eigenvalues meet (a line: two zeros),
+        # to a tenth of a millimetre; the area check asks for half a metre.
+        np.testing.assert_allclose(got, want, atol=2e-4)
 
 
 def test_track_problem_and_posed_match_their_numpy() -> None:

@@ -1283,13 +1283,31 @@ def match_cost(
 @nb.njit(cache=True, nogil=True)
 def principal_extents(total: np.ndarray, outer: np.ndarray, n: int) -> np.ndarray:
     """``floor._extents``: (3,) root-mean-square extents along the principal axes, largest
-    first, of n points given by their sum (3,) and sum of outer products (3, 3)."""
-    cov = np.empty((3, 3))
+    first, of n points given by their sum (3,) and sum of outer products (3, 3). The
+    covariance's eigenvalues in closed form (Smith's trigonometric solution of the symmetric
+    3 × 3 case; ``np.linalg.eigvalsh`` costs a compiled kernel a Python round trip)."""
+    c = np.empty((3, 3))
     for a in range(3):
         for b in range(3):
-            cov[a, b] = outer[a, b] / n - (total[a] / n) * (total[b] / n)
-    ev = np.linalg.eigvalsh(cov)
-    return np.sqrt(np.maximum(ev[::-1], 0.0))
+            c[a, b] = outer[a, b] / n - (total[a] / n) * (total[b] / n)
+    off = c[0, 1] ** 2 + c[0, 2] ** 2 + c[1, 2] ** 2
+    ev = np.empty(3)
+    if off == 0.0:
+        ev[0], ev[1], ev[2] = c[0, 0], c[1, 1], c[2, 2]
+        ev = np.sort(ev)[::-1].copy()
+    else:
+        q = (c[0, 0] + c[1, 1] + c[2, 2]) / 3.0
+        p = math.sqrt(((c[0, 0] - q) ** 2 + (c[1, 1] - q) ** 2 + (c[2, 2] - q) ** 2
+                       + 2.0 * off) / 6.0)  # fmt: skip
+        b00, b11, b22 = (c[0, 0] - q) / p, (c[1, 1] - q) / p, (c[2, 2] - q) / p
+        b01, b02, b12 = c[0, 1] / p, c[0, 2] / p, c[1, 2] / p
+        det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+               + b02 * (b01 * b12 - b11 * b02))  # fmt: skip
+        phi = math.acos(min(max(0.5 * det, -1.0), 1.0)) / 3.0
+        ev[0] = q + 2.0 * p * math.cos(phi)
+        ev[2] = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+        ev[1] = 3.0 * q - ev[0] - ev[2]
+    return np.sqrt(np.maximum(ev, 0.0))
 
 
 @nb.njit(cache=True, nogil=True)
