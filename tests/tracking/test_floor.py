@@ -177,7 +177,8 @@ def test_a_body_too_small_for_the_floor_it_stands_on_is_not_reported() -> None:
     """vtest.avi's camera tripod: the landmark model gives it a person's 3D skeleton, so the
     fit puts it where a person of that pixel size would stand, three times farther than the
     floor under its foot. Beside a walker of the right size, on a given floor, the walker is
-    reported on every frame and the small one never; without the floor both are."""
+    reported on every frame and the small one never; without the floor both are, and with a
+    floor that makes both too small."""
     from _synth import frame_poses, observe, person_lengths, walking_theta
     from xnect.tracking.tracker import Tracker
 
@@ -200,7 +201,10 @@ def test_a_body_too_small_for_the_floor_it_stands_on_is_not_reported() -> None:
     tiny_theta = thetas[1].copy()
     tiny_theta[:, 0:3] = to_camera((0.8, 0.3, 6.0))
     tiny = observe([thetas[0], tiny_theta], [lengths[0], lengths[1] * 0.3], small, seed=3)
-    for given, want in ((ground, {1}), (None, {1, 2})):
+    # A given floor 0.6 m below the camera instead of 2.5 makes both too small: the floor is
+    # what is wrong, and nobody is held back.
+    wrong = GroundPlane(0.6, math.radians(15))
+    for given, want in ((ground, {1}), (None, {1, 2}), (wrong, {1, 2})):
         camera = Camera.from_fov(1280, 720, ground=given)
         tracker = Tracker(camera)
         reported = []

@@ -279,7 +279,7 @@ def test_principal_extents_match_numpy() -> None:
     rng = np.random.default_rng(9)
     spread = rng.normal(0, 1, (200, 3)) * [3.0, 1.0, 0.01]  # feet on a floor
     turn = np.linalg.qr(rng.normal(0, 1, (3, 3)))[0]
-    line = np.outer(rng.uniform(0, 5, 200), [0.6, 0.0, 0.8]) + [1.0, 1.5, 4.0]  # one walker
+    line = np.outer(rng.uniform(0, 5, 200), [0.6, 0.0, 0.8]) + np.array([1.0, 1.5, 4.0])  # a line
     for pts in (spread, spread @ turn.T + [0.5, 1.4, 6.0], line, np.ones((200, 3)),
                 rng.normal(0, 1, (200, 3)) * [0.0, 2.0, 1.0]):  # fmt: skip
         cov = np.cov(pts.T, bias=True)

@@ -1734,7 +1734,8 @@ def place_frame(
     unfiltered height where not on_floor), both frames (``floor_frames``), and the count of
     frames in a row too small for the floor (off_floor; ``TrackerOptions.off_floor_*``:
     reported rows stay shown until that count reaches its frames, new ones hide from the
-    first); a row not hidden is marked shown. settings (16,): size_sigma, size_drift,
+    first; a frame in which more than half of the bodies measured are too small counts for
+    none of them); a row not hidden is marked shown. settings (16,): size_sigma, size_drift,
     foot_sigma_px, foot_sigma_rel, contact_sigma, accel_sigma, gate, max_outliers,
     manoeuvre_s, initial_speed_sigma, uncertain_m, log off_floor_ratio, off_floor_frames,
     and the height 1€'s min_cutoff, beta, d_cutoff (``tracker._place_settings``). Returns
@@ -1758,11 +1759,19 @@ def place_frame(
     world, camera, quat, sd, state = floor_frames(positions, size, x, height, rot,
                                                   camera_height, world_q, root_q, cov, outlier,
                                                   s[10])  # fmt: skip
+    # Too small only beside others who fit: when most of the frame's bodies are too small,
+    # the floor is what is wrong (a given plane off, or one not found yet), not the people.
+    measured, small = 0, 0
+    for u in range(p):
+        measured += math.isfinite(ratio[u])
+        small += ratio[u] < s[11]
+    counts = 2 * small <= measured
     hidden = np.zeros(p, np.bool_)
     for u in range(p):
         k = rows[u]
         if ratio[u] < s[11]:
-            off_floor[k] += 1
+            if counts:
+                off_floor[k] += 1
         elif math.isfinite(ratio[u]):
             off_floor[k] = 0
         hidden[u] = off_floor[k] >= (s[12] if shown[k] else 1)

@@ -112,7 +112,9 @@ class TrackerOptions:
     meets the floor nearer than off_floor_ratio of its fitted distance is less than that
     share of a person's size standing there (vtest.avi's camera tripod 0.31–0.37, its people
     0.84–1.64): a track reported before is held back after off_floor_frames such frames in a row,
-    one never reported from its first (until a frame fits the floor again)."""
+    one never reported from its first (until a frame fits the floor again). Only beside
+    bodies that fit: a frame in which more than half of those measured are too small blames
+    the floor (a wrong given plane), and counts for none of them."""
 
     weights: FitWeights = field(default_factory=FitWeights)
     match: MatchWeights = field(default_factory=MatchWeights)
