@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import pytest
 from _synth import Observed, frame_poses, observe, person_lengths, render, walking_theta
 from xnect.skeleton import NUM_JOINTS
 from xnect.tracking.camera import Camera
@@ -34,6 +37,10 @@ def test_tracked_to_wire_fills_every_field() -> None:
     assert back == wire
     # built without validation: what it holds must pass strict validation as it is
     assert PersonResult.model_validate(wire.model_dump(), strict=True) == wire
+    # Each field's shape is checked, by name.
+    for name in ("joints_3d", "dofs", "world_root_rotation"):
+        with pytest.raises(ValueError, match=rf"TrackedPerson\.{name}: expected shape"):
+            dataclasses.replace(person, **{name: np.zeros(5)})
 
 
 def test_people_to_wire_gives_each_person_its_own_rows_and_valid_models() -> None:

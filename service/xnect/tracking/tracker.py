@@ -213,24 +213,23 @@ class TrackedPerson:
     root_sd: float = 0.0
 
     def __post_init__(self) -> None:
-        j = NUM_JOINTS
-        expected = {
-            "joints_3d": (j, 3),
-            "joints_2d": (j, 2),
-            "confidence": (j,),
-            "rotations": (j, 4),
-            "root_position": (3,),
-            "dofs": (NUM_DOFS,),
-            "tracking_state": (j,),
-            "bone_offsets": (j, 3),
-            "world_joints": (j, 3),
-            "world_root_position": (3,),
-            "world_root_rotation": (4,),
-        }
-        for name, shape in expected.items():
-            got = getattr(self, name).shape
-            if got != shape:
-                raise ValueError(f"TrackedPerson.{name}: expected shape {shape}, got {got}")
+        got = (self.joints_3d.shape, self.joints_2d.shape, self.confidence.shape,
+               self.rotations.shape, self.root_position.shape, self.dofs.shape,
+               self.tracking_state.shape, self.bone_offsets.shape, self.world_joints.shape,
+               self.world_root_position.shape, self.world_root_rotation.shape)  # fmt: skip
+        if got != tuple(_PERSON_SHAPES.values()):  # one comparison: the tracker makes many
+            for (name, shape), g in zip(_PERSON_SHAPES.items(), got, strict=True):
+                if g != shape:
+                    raise ValueError(f"TrackedPerson.{name}: expected shape {shape}, got {g}")
+
+
+_J = NUM_JOINTS
+_PERSON_SHAPES = {
+    "joints_3d": (_J, 3), "joints_2d": (_J, 2), "confidence": (_J,), "rotations": (_J, 4),
+    "root_position": (3,), "dofs": (NUM_DOFS,), "tracking_state": (_J,),
+    "bone_offsets": (_J, 3), "world_joints": (_J, 3), "world_root_position": (3,),
+    "world_root_rotation": (4,),
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
