@@ -478,3 +478,52 @@ def test_the_floor_fit_finds_scipys_robust_least_squares_solution() -> None:
     np.testing.assert_allclose(jtj, want.jac.T @ want.jac, rtol=1e-3)
     np.testing.assert_allclose(fun, residuals(x), rtol=1e-12, atol=1e-12)
     assert abs(x[0] - truth.pitch) < math.radians(1.5) and abs(x[2] / 2.5 - 1) < 0.05
+
+
+def test_the_lifecycle_steps_match_their_numpy() -> None:
+    """``match_split``, ``lifecycle_marks`` and ``activate`` against the numpy they replaced
+    (``Tracker._match``'s split, ``_lifecycle``'s marks, ``_absorb``'s activation), on random
+    tables of tracks in every state."""
+    tentative, active, lost = kernels.TENTATIVE, kernels.ACTIVE, kernels.LOST
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        n, t_us = int(rng.integers(0, 30)), 10_000_000
+        state = rng.integers(0, 3, n).astype(np.int8)
+        last_us = t_us - rng.integers(0, 5_000_000, n)
+        ids = np.where(rng.random(n) < 0.5, -1, rng.integers(1, 99, n))
+        # match_split
+        keep, age, recent, gone = kernels.match_split(state, last_us, t_us, 3.0, 1.0)
+        was_lost = state == lost
+        want_keep = ~was_lost | ((t_us - last_us) * 1e-6 <= 3.0)
+        want_age = (t_us - last_us[want_keep]) * 1e-6
+        kept_lost = was_lost[want_keep]
+        np.testing.assert_array_equal(keep, want_keep)
+        np.testing.assert_array_equal(age, want_age)
+        np.testing.assert_array_equal(recent, np.flatnonzero(~kept_lost | (want_age <= 1.0)))
+        np.testing.assert_array_equal(gone, np.flatnonzero(kept_lost & (want_age > 1.0)))
+        # lifecycle_marks
+        det_of = np.where(rng.random(n) < 0.5, -1, rng.integers(0, 5, n))
+        tl = rng.random(n) < 0.2
+        s2, tl2 = state.copy(), tl.copy()
+        stay = kernels.lifecycle_marks(det_of, s2, ids, tl2, last_us, t_us, 1.0)
+        unseen = (det_of < 0) & (state != lost)
+        want_s, want_tl = state.copy(), tl.copy()
+        want_s[unseen] = lost
+        want_tl[unseen & (ids < 0)] = True
+        np.testing.assert_array_equal(s2, want_s)
+        np.testing.assert_array_equal(tl2, want_tl)
+        np.testing.assert_array_equal(stay, ~(want_tl & ((t_us - last_us) * 1e-6 > 1.0)))
+        # activate
+        seen = np.sort(rng.choice(n, int(rng.integers(0, n + 1)), replace=False)).astype(np.int64)
+        hits = rng.integers(0, 4, n)
+        first = bool(rng.random() < 0.2)
+        s3, ids3 = state.copy(), ids.copy()
+        nxt = kernels.activate(seen, hits, s3, ids3, 2, first, 100)
+        want_s, want_ids = state.copy(), ids.copy()
+        ready = (hits[seen] >= 2) | first
+        want_s[seen[(want_s[seen] == tentative) & ready]] = active
+        need = seen[(want_s[seen] == active) & (want_ids[seen] < 0)]
+        want_ids[need] = 100 + np.arange(len(need))
+        np.testing.assert_array_equal(s3, want_s)
+        np.testing.assert_array_equal(ids3, want_ids)
+        assert nxt == 100 + len(need)

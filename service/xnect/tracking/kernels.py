@@ -1778,3 +1778,68 @@ def place_frame(
         if not hidden[u]:
             shown[k] = True
     return world, camera, quat, sd, state, size, hidden
+
+
+# --------------------------------------------------------------------------- lifecycle
+TENTATIVE, ACTIVE, LOST = 0, 1, 2  # track states (``tracker``'s)
+
+
+@nb.njit(cache=True, nogil=True)
+def match_split(
+    state: np.ndarray, last_us: np.ndarray, t_us: int, retention_s: float, coast_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """``Tracker._match``'s split of the tracks (state (N,) int8, last seen last_us (N,)) at
+    t_us: which to keep (N,) bool (all but those lost for longer than retention_s), and, over
+    the kept ones in order, each one's age (K,) seconds, those seen within coast_s or not
+    lost (recent, indices into the kept) and those lost for longer (gone)."""
+    n = state.shape[0]
+    keep = np.empty(n, np.bool_)
+    for i in range(n):
+        keep[i] = state[i] != LOST or (t_us - last_us[i]) * 1e-6 <= retention_s
+    k = int(keep.sum())
+    age = np.empty(k)
+    is_recent = np.empty(k, np.bool_)
+    u = 0
+    for i in range(n):
+        if keep[i]:
+            age[u] = (t_us - last_us[i]) * 1e-6
+            is_recent[u] = state[i] != LOST or age[u] <= coast_s
+            u += 1
+    return keep, age, np.flatnonzero(is_recent), np.flatnonzero(~is_recent)
+
+
+@nb.njit(cache=True, nogil=True)
+def lifecycle_marks(
+    det_of: np.ndarray, state: np.ndarray, ids: np.ndarray, tentative_lost: np.ndarray,
+    last_us: np.ndarray, t_us: int, coast_s: float,
+) -> np.ndarray:  # fmt: skip
+    """``Tracker._lifecycle`` in place: tracks unseen this frame (det_of (N,) < 0) that were
+    not lost become lost (one without an id, tentative_lost); returns which stay (N,) bool:
+    all but the tentative ones lost for longer than coast_s."""
+    n = state.shape[0]
+    stay = np.empty(n, np.bool_)
+    for i in range(n):
+        if det_of[i] < 0 and state[i] != LOST:
+            state[i] = LOST
+            if ids[i] < 0:
+                tentative_lost[i] = True
+        stay[i] = not (tentative_lost[i] and (t_us - last_us[i]) * 1e-6 > coast_s)
+    return stay
+
+
+@nb.njit(cache=True, nogil=True)
+def activate(
+    seen: np.ndarray, hits: np.ndarray, state: np.ndarray, ids: np.ndarray, min_hits: int,
+    first_frame: bool, next_id: int,
+) -> int:  # fmt: skip
+    """``Tracker._absorb``'s activation in place: each seen track (rows, in track order)
+    that is tentative becomes active with min_hits hits (or on the tracker's first frame);
+    each active one without an id gets the next, from next_id. Returns the next id after."""
+    for u in range(seen.shape[0]):
+        k = seen[u]
+        if state[k] == TENTATIVE and (hits[k] >= min_hits or first_frame):
+            state[k] = ACTIVE
+        if state[k] == ACTIVE and ids[k] < 0:
+            ids[k] = next_id
+            next_id += 1
+    return next_id

@@ -62,7 +62,7 @@ from xnect.tracking.kinematics import (
 from xnect.tracking.one_euro import OneEuroBank, OneEuroParams
 from xnect.tracking.roots import RootFilterOptions
 
-TENTATIVE, ACTIVE, LOST = 0, 1, 2  # track states
+TENTATIVE, ACTIVE, LOST = kernels.TENTATIVE, kernels.ACTIVE, kernels.LOST  # track states
 _PARENT_ARR = np.array(PARENTS)
 _REST_LENGTHS = rest_lengths()
 _REST_UNIT = bone_offsets(np.ones((1, NUM_JOINTS)))[0]  # (J, 3) the rest bones' directions
@@ -458,12 +458,9 @@ class Tracker:
         retention, then returns each track's detection index (N,) (-1: none) and the
         unmatched detection indices."""
         opt, tk = self.options, self._tracks
-        lost = tk.state == LOST
-        tk.keep(~lost | ((t_us - tk.last_us) * 1e-6 <= opt.retention_s))
-        age = (t_us - tk.last_us) * 1e-6
-        lost = tk.state == LOST
-        recent = np.flatnonzero(~lost | (age <= opt.coast_s))
-        gone = np.flatnonzero(lost & (age > opt.coast_s))
+        keep, age, recent, gone = kernels.match_split(tk.state, tk.last_us, t_us,
+                                                      opt.retention_s, opt.coast_s)  # fmt: skip
+        tk.keep(keep)
         det_of = np.full(len(tk), -1, np.int64)
         unmatched = np.arange(det.size)
         if recent.size and det.size:
@@ -511,10 +508,8 @@ class Tracker:
         confirmed); each unmatched detection starts a track. Returns each track's detection
         index (-1: unseen) after that."""
         opt, tk = self.options, self._tracks
-        unseen = (det_of < 0) & (tk.state != LOST)
-        tk.state[unseen] = LOST
-        tk.tentative_lost[unseen & (tk.id < 0)] = True
-        stay = ~(tk.tentative_lost & ((t_us - tk.last_us) * 1e-6 > opt.coast_s))
+        stay = kernels.lifecycle_marks(det_of, tk.state, tk.id, tk.tentative_lost, tk.last_us,
+                                       t_us, opt.coast_s)  # fmt: skip
         tk.keep(stay)
         tk.add(len(unmatched), t_us)
         return np.concatenate([det_of[stay], unmatched])
@@ -538,10 +533,8 @@ class Tracker:
             opt.appearance_frames, opt.bone_frames,
         )  # fmt: skip
         # Activation (the tracker's first frame activates at once) and ids, in track order.
-        ready = (tk.hits[seen] >= opt.min_hits) | (self._frames == 0)
-        tk.state[seen[(tk.state[seen] == TENTATIVE) & ready]] = ACTIVE
-        need = seen[(tk.state[seen] == ACTIVE) & (tk.id[seen] < 0)]
-        tk.id[need] = self._new_ids(len(need))
+        self._next_id = kernels.activate(seen, tk.hits, tk.state, tk.id, opt.min_hits,
+                                         self._frames == 0, self._next_id)  # fmt: skip
         t_s = t_us * 1e-6
         tk.in_2d[seen] = tk.f2d.step(seen, det.j2d_or_nan[rows], t_s)
         tk.in_3d[seen] = tk.f3d.step(seen, det.j3d_or_nan[rows], t_s)
