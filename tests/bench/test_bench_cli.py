@@ -90,3 +90,23 @@ def test_unknown_benchmark_is_refused() -> None:
                           capture_output=True, text=True)  # fmt: skip
     assert done.returncode == 2
     assert "unknown benchmark 'nope'" in done.stderr and "sessions" in done.stderr
+
+
+def test_interleave_times_two_trees_in_turns(tmp_path: Path) -> None:
+    """``bench/interleave.py`` with this tree as both sides: each side's updates counted,
+    the figures printed and written (no speed judged)."""
+    repo = Path(__file__).resolve().parents[2]
+    out = tmp_path / "ab.json"
+    done = subprocess.run(
+        [sys.executable, str(repo / "bench" / "interleave.py"), str(repo), str(repo),
+         "--people", "2", "--turns", "3", "--chunk", "4", "--core", "0", "--out", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    printed = json.loads(done.stdout)
+    assert printed == json.loads(out.read_text())
+    assert printed["people"] == 2
+    for side in ("old", "new"):
+        assert printed[side]["updates"] == 12 and printed[side]["tree"] == str(repo)
+        assert 0 < printed[side]["p50"] <= printed[side]["p99"]
+    assert printed["ratio_p50_new_vs_old"] > 0
