@@ -527,3 +527,31 @@ def test_the_lifecycle_steps_match_their_numpy() -> None:
         np.testing.assert_array_equal(s3, want_s)
         np.testing.assert_array_equal(ids3, want_ids)
         assert nxt == 100 + len(need)
+
+
+def test_adding_people_to_the_floor_is_adding_their_planted_feet() -> None:
+    """``FloorEstimator.add_people`` (``kernels.floor_evidence``) against ``add`` of the feet
+    the tracker used to pick in numpy: the planted foot of each person whose two ankles are
+    seen, with its height and id; the same ring, sums and returned feet, also when one frame
+    brings more feet than the ring holds."""
+    from xnect.tracking.floor import planted_feet
+
+    rng = np.random.default_rng(12)
+    ankles = FOOT_JOINTS[:2]
+    for ring in (50, 4):
+        a = FloorEstimator(FloorOptions(max_points=ring, min_points=10**6), None)
+        b = FloorEstimator(FloorOptions(max_points=ring, min_points=10**6), None)
+        for _ in range(15):
+            p = int(rng.integers(0, 9))
+            pos = rng.normal(0, 0.4, (p, J, 3)) + np.array([0.0, 1.0, 5.0])
+            conf = rng.uniform(0, 1, (p, J))
+            ids = rng.integers(1, 20, p)
+            feet = a.add_people(pos, conf, ids, 0.5)
+            want, _ = planted_feet(pos, b.floor.plane)
+            seen = np.flatnonzero(conf[:, ankles].min(axis=1) >= 0.5)
+            b.add(pos[seen, FOOT_JOINTS[want[seen]]], FOOT_HEIGHTS[want[seen]], ids[seen])
+            np.testing.assert_array_equal(feet, want)
+            for name in ("_points", "_offsets", "_people", "_count", "_new"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+            np.testing.assert_allclose(a._sum, b._sum, atol=1e-9)
+            np.testing.assert_allclose(a._outer, b._outer, atol=1e-9)
