@@ -9,10 +9,10 @@ Fit: the plane's pitch, roll and camera height by robust least squares (soft-L1 
 Levenberg–Marquardt on the Triggs-corrected residuals as scipy's ``least_squares`` takes
 them, compiled: ``kernels.floor_fit``, 0.45–0.6 ms for 3000 feet against scipy's 2.8–4.5 ms,
 the same plane within 1e-4 of its sd) over up to ``max_points`` recent feet. A foot's view
-ray is precise; its distance (from the person's size in the fit) is not, and its error is mostly one
-constant per person (their unknown true size). So each residual is the log ratio of the
-fitted distance to the distance at which the ray meets the plane at the foot's planted height
-(errors along the ray, where they are), less that person's log size error: a random effect
+ray is precise; its distance (from the person's size in the fit) is not, and its error is
+mostly one constant per person (their unknown true size). So each residual is the log ratio
+of the fitted distance to the distance at which the ray meets the plane at the foot's planted
+height (errors along the ray, where they are), less that person's log size error: a random effect
 with prior σ ``size_sigma``, profiled out in closed form (the ridge mean of the person's
 residuals). The plane's tilt then comes from how each person's distance changes as they
 move, its height from the people's sizes on average. Started from a principal-axes plane fit
