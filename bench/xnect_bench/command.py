@@ -21,16 +21,16 @@ def add_command(sub: Any) -> None:
         "what",
         nargs="?",
         default="pipeline",
-        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, schedule, all, "
-        "backbone, native_people",
+        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, schedule, identity, "
+        "all, backbone, native_people",
     )
     p.add_argument("--cache-dir", default=None)
     p.add_argument(
         "--frames",
         type=int,
         default=None,
-        help="frames per benchmark (default: its own; mediapipe 300, crowd 300, stage3 100, "
-        "others 30)",
+        help="frames per benchmark (default: its own; mediapipe 300, crowd 300, identity 300, "
+        "stage3 100, others 30)",
     )
     p.add_argument(
         "--providers",

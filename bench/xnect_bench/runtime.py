@@ -951,6 +951,24 @@ def bench_schedule(args: argparse.Namespace, estimator: Any = None) -> dict[str,
     return {"benchmark": "schedule", "video": path.name, **run(estimator, frames, options)}
 
 
+def bench_identity(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
+    """Identities and partly hidden people against truth: real people walking across a
+    1280×720 frame in front of and behind one another (`xnect_bench.identity`)."""
+    from xnect_bench.identity import run
+
+    data = shared_data_dir(getattr(args, "data", None))
+    if data is None:
+        raise SystemExit("xnect bench identity: ../shared/data not found")
+    if estimator is None:
+        from xnect.pipeline.loading import load_default_estimator
+
+        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    counts = parse_counts(getattr(args, "people", None) or "16")
+    frames = frames_of(args, 300)
+    runs = [run(estimator, data, count=n, frames=frames) for n in counts]
+    return {"benchmark": "identity", "runs": runs}
+
+
 def _native(name: str) -> Any:
     def run(args: argparse.Namespace) -> dict[str, Any]:
         from xnect_bench import native
@@ -972,6 +990,7 @@ BENCHES = {
     "stage3": bench_stage3,
     "floor": bench_floor,
     "schedule": bench_schedule,
+    "identity": bench_identity,
     "all": bench_all,
 }
 

@@ -85,6 +85,20 @@ def test_crowd_bench_reports_recall_against_count_and_height(model_cache: Path |
     assert levels[(12, 90)]["recall_oks50"] >= 0.9
 
 
+def test_identity_bench_reports_ids_and_recall_by_share_in_sight(
+    model_cache: Path | None,
+) -> None:
+    r = bench("identity", "--people", "6", "--frames", "40", cache=model_cache)
+    (run,) = r["runs"]
+    assert run["walkers"] == 6 and run["frames"] == 40
+    ids = run["identity"]
+    assert 0.0 < ids["recall"] <= 1.0 and 0.0 < ids["idf1"] <= 1.0
+    assert ids["switches"] >= 0 and ids["ids"] >= 1
+    for figures in run["recall_by_share_in_sight"].values():
+        assert set(figures) == {"under 50 %", "50-80 %", "80-99 %", "all in sight"}
+    assert run["recall_by_share_in_sight"]["every_pass"]["all in sight"]["people"] > 0
+
+
 def test_unknown_benchmark_is_refused() -> None:
     done = subprocess.run([sys.executable, "-m", "xnect.cli", "bench", "nope"],
                           capture_output=True, text=True)  # fmt: skip

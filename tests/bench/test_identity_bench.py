@@ -1,0 +1,81 @@
+"""The identity benchmark's scenes (labelled walkers passing one another) and, on a real
+crossing, Stage I–III keeping both people's ids."""
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from xnect_bench import identity
+
+SIZE = (640, 480)
+FPS = 25.0
+
+
+@pytest.fixture(scope="module")
+def pool(shared_data: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    return identity.person_pool(shared_data)
+
+
+def _walker(pool: Any, k: int, tall: float, foot: float, x0: float, speed: float) -> Any:
+    """Pool person k scaled to a picture ``tall`` px high, standing at ``foot``, at x0."""
+    picture, kp = pool[k]
+    s = tall / picture.shape[0]
+    keypoints = np.asarray(kp, float).copy()
+    keypoints[:, :2] *= s
+    pic = cv2.resize(picture, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    return identity.Walker(pic, keypoints, foot, x0, 0, speed)
+
+
+def _inside(k: np.ndarray, corner: tuple[int, int], picture: np.ndarray) -> np.ndarray:
+    (x0, y0), (h, w) = corner, picture.shape[:2]
+    return (k[:, 0] >= x0) & (k[:, 0] < x0 + w) & (k[:, 1] >= y0) & (k[:, 1] < y0 + h)
+
+
+def test_a_joint_behind_a_nearer_walker_or_outside_the_frame_is_not_labelled(pool) -> None:
+    far = _walker(pool, 0, 150, 300, 200, 0.0)
+    near = _walker(pool, 6, 160, 420, 200 + far.picture.shape[1] / 2, 0.0)
+    edge = _walker(pool, 3, 120, 460, SIZE[0] - 30, 0.0)
+    frame, truth = identity.render([far, near, edge], identity.background(SIZE), 0, FPS)
+    assert frame.shape == (SIZE[1], SIZE[0], 3)
+    by_id = dict(zip(truth.ids.tolist(), truth.keypoints, strict=True))
+    assert 1 in by_id and (by_id[1][:, 2] > 0).sum() == (near.keypoints[:, 2] > 0).sum()
+    assert 0 in by_id  # half of the far walker is in sight
+    under = _inside(by_id[0], identity.placement(near, 1, 0, FPS), near.picture)
+    labelled = far.keypoints[:, 2] > 0
+    assert np.any(under & labelled)  # the scene does hide some of its joints
+    assert np.array_equal(by_id[0][:, 2] > 0, labelled & ~under)
+    if 2 in by_id:  # at the frame's edge: only the joints inside the frame
+        seen = by_id[2][:, 2] > 0
+        assert np.all(by_id[2][seen, 0] < SIZE[0])
+        assert seen.sum() < (edge.keypoints[:, 2] > 0).sum()
+
+
+def test_walkers_enter_from_their_side_and_face_their_way(pool) -> None:
+    scene = identity.walkers(pool, 6, SIZE, (80, 160), 100, FPS, seed=3)
+    for w in scene:
+        assert (w.speed > 0) == (w.x0 < 0)  # walking right enters from the left
+        vis = w.keypoints[:, 2] > 0
+        h, wd = w.picture.shape[:2]
+        assert np.all((w.keypoints[vis, 0] >= 0) & (w.keypoints[vis, 0] < wd))
+        assert np.all((w.keypoints[vis, 1] >= 0) & (w.keypoints[vis, 1] < h))
+    nearer = sorted(scene, key=lambda w: w.foot)
+    assert nearer[0].picture.shape[0] < nearer[-1].picture.shape[0]  # perspective
+
+
+def test_two_people_crossing_keep_their_ids(pool, estimator) -> None:
+    # the far walker passes behind the near one, hidden for a dozen frames, and comes out
+    far = _walker(pool, 0, 150, 300, 60, 6.0)
+    near = _walker(pool, 6, 190, 330, 470, -6.0)
+    scene, bg, frames = [far, near], identity.background(SIZE), 75
+    poses, _ = identity.stage12(estimator, scene, bg, frames, FPS)
+    scores, ids = identity.stage3(poses, scene, bg, FPS)
+    truths = [t for _, t in identity.video(scene, bg, frames, FPS)]
+    hidden = [t for t in truths if 0 not in t.ids]
+    assert len(hidden) >= 3, "the scene must hide the far walker for a while"
+    assert scores.switches == 0
+    assert scores.ids_per_person == 1.0
+    assert ids == 2
+    assert scores.recall >= 0.9
+    assert scores.precision >= 0.95
