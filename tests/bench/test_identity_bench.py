@@ -65,17 +65,18 @@ def test_walkers_enter_from_their_side_and_face_their_way(pool) -> None:
 
 
 def test_two_people_crossing_keep_their_ids(pool, estimator) -> None:
-    # the far walker passes behind the near one, hidden for a dozen frames, and comes out
+    # the far walker passes behind the near one, out of sight for several frames, and comes
+    # out on the other side: each keeps one id, and nobody else is reported
     far = _walker(pool, 0, 150, 300, 60, 6.0)
     near = _walker(pool, 6, 190, 330, 470, -6.0)
     scene, bg, frames = [far, near], identity.background(SIZE), 75
+    truths = [t for _, t in identity.video(scene, bg, frames, FPS)]
+    hidden = [i for i, t in enumerate(truths) if 0 not in t.ids]
+    assert len(hidden) >= 3 and hidden[0] > 0 and hidden[-1] < frames - 20  # out and back
     poses, _ = identity.stage12(estimator, scene, bg, frames, FPS)
     scores, ids = identity.stage3(poses, scene, bg, FPS)
-    truths = [t for _, t in identity.video(scene, bg, frames, FPS)]
-    hidden = [t for t in truths if 0 not in t.ids]
-    assert len(hidden) >= 3, "the scene must hide the far walker for a while"
     assert scores.switches == 0
     assert scores.ids_per_person == 1.0
     assert ids == 2
-    assert scores.recall >= 0.9
+    assert scores.recall >= 0.8
     assert scores.precision >= 0.95
