@@ -214,7 +214,8 @@ def test_a_person_first_seen_behind_another_learns_its_own_colours(
     ]
     obs = observe(thetas, [person_lengths(1.0, 3), person_lengths(1.1, 4)], CAM, seed=5)
     hidden = range(45, 75)
-    tracker = Tracker(CAM, TrackerOptions(appearance_max_covered=max_covered))
+    # hidden for longer than the coasting window: re-identification by appearance decides
+    tracker = Tracker(CAM, TrackerOptions(appearance_max_covered=max_covered, coast_s=0.9))
     ids = _run(tracker, obs, [BLUE, RED], visible=lambda t, k: k != 0 or t not in hidden)
     assert ids[hidden.start - 1][1] == ids[-1][1]  # red, in front, kept throughout
     assert (ids[-1][0] == ids[hidden.start - 1][0]) is back

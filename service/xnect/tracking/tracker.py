@@ -84,7 +84,10 @@ class TrackerOptions:
     reid_gate_2d + reid_gate_growth × seconds-lost person-box heights of where it would be
     had it kept its last 2D velocity. retention_s: how long a lost identity is kept.
     coast_s: a track unseen for at most this long is still matched by the full cost
-    (detections flicker). min_hits: frames before
+    (detections flicker; vtest.avi's small far walkers drop out for a second or more: 1 s
+    gave 34 ids, 1.5 s 30, with the same detectable switches, 1, and `xnect bench identity`'s
+    labelled walkers, look-alikes side by side included, switch no more at 2 s than at 1 s:
+    none). min_hits: frames before
     a new track gets an id and is reported (the tracker's first frame activates at once).
     appearance_refresh_s: appearance update period; appearance_frames: frames averaged into
     the appearance at arrival and after each refresh; appearance_max_covered: a frame whose
@@ -125,7 +128,7 @@ class TrackerOptions:
     reid_gate_2d: float = 0.5
     reid_gate_growth: float = 0.5
     retention_s: float = 3.0
-    coast_s: float = 1.0
+    coast_s: float = 1.5
     min_hits: int = 2
     appearance_refresh_s: float = 30.0
     appearance_frames: int = 10
