@@ -49,6 +49,21 @@ def shared_data_dir(given: str | None = None) -> Path | None:
     return next((c for c in candidates if c.is_dir()), None)
 
 
+def needed_data(args: argparse.Namespace, bench: str) -> Path:
+    """``../shared/data`` (or ``--data``), which benchmark ``bench`` cannot run without."""
+    data = shared_data_dir(getattr(args, "data", None))
+    if data is None:
+        raise SystemExit(f"xnect bench {bench}: ../shared/data not found (set XNECT_SHARED_DATA)")
+    return data
+
+
+def default_estimator(args: argparse.Namespace) -> Any:
+    """The default Stage I/II models with the benchmark's options (built on first use)."""
+    from xnect.pipeline.loading import load_default_estimator
+
+    return load_default_estimator(_cache(args), estimator_options(args))
+
+
 def letterbox_to(image: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resize keeping aspect into a (height, width, 3) black canvas, centred."""
     h, w = image.shape[:2]
@@ -146,10 +161,8 @@ def time_scenes(
 
 
 def bench_pipeline(args: argparse.Namespace) -> dict[str, Any]:
-    from xnect.pipeline.loading import load_default_estimator
-
     t0 = time.perf_counter()
-    estimator = load_default_estimator(_cache(args), estimator_options(args))
+    estimator = default_estimator(args)
     load_s = time.perf_counter() - t0
     scenes: dict[str, list[np.ndarray]] = {}
     data = shared_data_dir(getattr(args, "data", None))
@@ -411,13 +424,8 @@ def run_people(
 
 
 def bench_people(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
-    data = shared_data_dir(getattr(args, "data", None))
-    if data is None:
-        raise SystemExit("xnect bench people: ../shared/data not found (set XNECT_SHARED_DATA)")
-    if estimator is None:
-        from xnect.pipeline.loading import load_default_estimator
-
-        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    data = needed_data(args, "people")
+    estimator = estimator if estimator is not None else default_estimator(args)
     counts = parse_counts(getattr(args, "people", None) or "1-10")
     scenes = people_scenes(data, counts)
     import zenoh
@@ -579,13 +587,8 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
     pipeline on the same 640×480 frames of a real person panned and zoomed smoothly: ours,
     MediaPipe, ours again (a change of load hits both). The ratio counts only when MediaPipe
     kept the person in ≥ 95 % of the frames (it must do the same work)."""
-    data = shared_data_dir(getattr(args, "data", None))
-    if data is None:
-        raise SystemExit("xnect bench mediapipe: ../shared/data not found")
-    if estimator is None:
-        from xnect.pipeline.loading import load_default_estimator
-
-        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    data = needed_data(args, "mediapipe")
+    estimator = estimator if estimator is not None else default_estimator(args)
     python = bench_venv_python(_cache(args))
     frames = panned_person_frames(data, max(frames_of(args, 300), 30))
     time_tracked(estimator, frames[:5])  # warm-up
@@ -623,14 +626,9 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
     from xnect.evaluation import match_greedy, oks
     from xnect.skeleton import COCO_INDEX
 
-    data = shared_data_dir(getattr(args, "data", None))
-    if data is None:
-        raise SystemExit("xnect bench crowd: ../shared/data not found")
+    data = needed_data(args, "crowd")
     tool = data.parent / "tools" / "crowd_scene.py"
-    if estimator is None:
-        from xnect.pipeline.loading import load_default_estimator
-
-        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    estimator = estimator if estimator is not None else default_estimator(args)
     levels = [(1280, 720, 12, 90), (1280, 720, 12, 60), (1280, 720, 24, 120),
               (1280, 720, 6, 150), (1280, 720, 12, 250), (640, 480, 6, 100)]  # fmt: skip
     rows = []
@@ -816,9 +814,7 @@ def stream_sessions(
 def bench_sessions(args: argparse.Namespace) -> dict[str, Any]:
     import tempfile
 
-    data = shared_data_dir(getattr(args, "data", None))
-    if data is None:
-        raise SystemExit("xnect bench sessions: ../shared/data not found")
+    data = needed_data(args, "sessions")
     frame = single_person_frames(data)[0]
     jpeg = _jpeg(frame)
     levels = parse_counts(getattr(args, "sessions", None) or "1,2,4,8")
@@ -869,10 +865,8 @@ def bench_sessions(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def bench_all(args: argparse.Namespace) -> dict[str, Any]:
-    from xnect.pipeline.loading import load_default_estimator
-
     t0 = time.perf_counter()
-    estimator = load_default_estimator(_cache(args), estimator_options(args))
+    estimator = default_estimator(args)
     load_s = round(time.perf_counter() - t0, 2)
     out: dict[str, Any] = {
         "benchmark": "all",
@@ -942,10 +936,7 @@ def bench_schedule(args: argparse.Namespace, estimator: Any = None) -> dict[str,
     path = Path(getattr(args, "video", None) or OPENCV_SAMPLES / "vtest.avi")
     if not path.is_file():
         raise SystemExit(f"xnect bench schedule: {path} not found (Debian's opencv-doc)")
-    if estimator is None:
-        from xnect.pipeline.loading import load_default_estimator
-
-        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    estimator = estimator if estimator is not None else default_estimator(args)
     frames = video_frames(path, frames_of(args, 10**6))
     options = ScheduleOptions.from_settings(runtime_settings())
     return {"benchmark": "schedule", "video": path.name, **run(estimator, frames, options)}
@@ -956,13 +947,8 @@ def bench_identity(args: argparse.Namespace, estimator: Any = None) -> dict[str,
     1280×720 frame in front of and behind one another (`xnect_bench.identity`)."""
     from xnect_bench.identity import run
 
-    data = shared_data_dir(getattr(args, "data", None))
-    if data is None:
-        raise SystemExit("xnect bench identity: ../shared/data not found")
-    if estimator is None:
-        from xnect.pipeline.loading import load_default_estimator
-
-        estimator = load_default_estimator(_cache(args), estimator_options(args))
+    data = needed_data(args, "identity")
+    estimator = estimator if estimator is not None else default_estimator(args)
     counts = parse_counts(getattr(args, "people", None) or "16")
     frames = frames_of(args, 300)
     runs = [run(estimator, data, count=n, frames=frames) for n in counts]
