@@ -82,8 +82,9 @@ def walkers(
     seed: int = 0,
 ) -> list[Walker]:
     """``count`` walkers over ``frames`` frames of a w × h scene: baselines spread over the
-    lower two thirds of the frame, heights from heights[0] (farthest) to heights[1]
-    (nearest) px, entering from either side at times spread over the first half."""
+    lower three fifths of the frame, picture heights from heights[0] (farthest) to
+    heights[1] (nearest) px, each entering from a side drawn at random, the first two at
+    once and the others at times spread over the first half of the clip."""
     w, h = size
     rng = np.random.default_rng(seed)
     far, near = 0.4 * h, 0.97 * h

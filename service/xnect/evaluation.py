@@ -1,5 +1,8 @@
 """Accuracy metrics: COCO OKS with person matching, root-relative MPJPE, and the identity
-metrics of multi-person tracking (IDF1, identity switches, fragmentations)."""
+metrics of multi-person tracking (IDF1, identity switches, fragmentations).
+
+The identity metrics are written here rather than taken from py-motmetrics: its last release
+(1.4, 2022) calls ``np.asfarray``, which numpy 2 removed, and it brings pandas along."""
 
 from __future__ import annotations
 
