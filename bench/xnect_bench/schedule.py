@@ -94,7 +94,8 @@ def run(
     edge = np.array([x for r in rows for x in r["missed_edge"]], bool)
     covered = np.array([x for r in rows for x in r["missed_covered"]], bool)
     schedule = {"whole_every": options.whole_every, "sweep_frames": options.sweep_frames,
-                "sweep_max_frames": options.sweep_max_frames}  # fmt: skip
+                "sweep_max_frames": options.sweep_max_frames,
+                "search_frames": options.search_frames}  # fmt: skip
     return {
         "frames": len(frames),
         "checked_frames": len(rows),

@@ -123,6 +123,11 @@ class Settings(BaseSettings):
         description="longest sweep period: sweeps that find nobody new double the period up "
         "to this (0: no backing off)",
     )  # fmt: skip
+    proposal_search_frames: int = Field(
+        15, ge=0,
+        description="frames a tracked stream looks again, with each glance, where someone who "
+        "vanished behind another person should be (0: never)",
+    )  # fmt: skip
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
     )

@@ -7,6 +7,8 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from xnect.evaluation import oks
+from xnect.skeleton import COCO_INDEX
 from xnect_bench import identity
 
 SIZE = (640, 480)
@@ -80,3 +82,22 @@ def test_two_people_crossing_keep_their_ids(pool, estimator) -> None:
     assert ids == 2
     assert scores.recall >= 0.8
     assert scores.precision >= 0.95
+    # the stream looks where the hidden walker should be: found again soon after it is
+    # wholly in sight (without that search, only when the sweep's tile came: 12 frames)
+    labelled = (far.keypoints[:, 2] > 0).sum()
+    out = next(t for t in range(hidden[-1], frames) if _in_sight(truths[t], 0) == labelled)
+    found = next(t for t in range(out, frames) if _found(poses[t], truths[t], 0))
+    assert found - out <= 6, f"found {found - out} frames after it came out"
+
+
+def _in_sight(truth: Any, walker: int) -> int:
+    ids = truth.ids.tolist()
+    return int((truth.keypoints[ids.index(walker), :, 2] > 0).sum()) if walker in ids else 0
+
+
+def _found(poses: Any, truth: Any, walker: int) -> bool:
+    g = truth.ids.tolist().index(walker)
+    kp = np.asarray(poses.joints_2d, float)[:, COCO_INDEX]
+    return bool(len(kp)) and bool(
+        oks(kp, truth.keypoints[g : g + 1], truth.areas[g : g + 1]).max() >= 0.5
+    )

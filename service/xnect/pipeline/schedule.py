@@ -5,6 +5,7 @@ Kept apart from the models (no ONNX Runtime here) so the worker's session state 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -81,6 +82,11 @@ class ScheduleOptions:
       sweeping; one person at a desk stops paying for it (a small newcomer is then found
       within ``sweep_max_frames`` frames, a large one by the glance).
 
+    - where a followed person vanished beside someone still followed (walked behind them),
+      the tiles around where that person should be by now (their region moved on at the
+      speed it had) run with every glance for ``search_frames`` frames (0: never), until
+      someone new is found there: people passing behind others are found as they come out.
+
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed.
     """
@@ -89,13 +95,15 @@ class ScheduleOptions:
     sweep_frames: int = 15
     every_frame: bool = False
     sweep_max_frames: int = 120
+    search_frames: int = 15
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
         """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``,
-        ``_SWEEP_MAX_FRAMES``)."""
+        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``)."""
         return cls(settings.proposal_whole_every, settings.proposal_sweep_frames,
-                   sweep_max_frames=settings.proposal_sweep_max_frames)  # fmt: skip
+                   sweep_max_frames=settings.proposal_sweep_max_frames,
+                   search_frames=settings.proposal_search_frames)  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
@@ -104,6 +112,8 @@ class ScheduleOptions:
             raise ValueError(f"sweep_frames: expected ≥ 0, got {self.sweep_frames}")
         if self.sweep_max_frames < 0:
             raise ValueError(f"sweep_max_frames: expected ≥ 0, got {self.sweep_max_frames}")
+        if self.search_frames < 0:
+            raise ValueError(f"search_frames: expected ≥ 0, got {self.search_frames}")
 
 
 class PersonStream:
@@ -128,6 +138,11 @@ class PersonStream:
         self.lost_at: tuple[tuple[float, float, float], ...] = ()
         self.regions: np.ndarray | None = None
         self.backoff = 1  # the sweep runs on every backoff-th frame
+        # where people who vanished behind others should be: (cx, cy, side, rotation, vx, vy)
+        # px and px per frame; frames each search still runs; the regions of frames before
+        self.searches = np.zeros((0, 6))
+        self.search_left = np.zeros(0, np.int64)
+        self.history: list[np.ndarray] = []
         self._sweep_step = 1  # sweep steps so far, the first frame's full pass counted as one
         self._found_in_sweep = False
 
@@ -142,7 +157,8 @@ class PersonStream:
         sweep = o.sweep_frames > 0 and i % self.backoff == 0
         plan = ProposalPlan(
             whole=whole, glance=whole and not search, sweep=self._sweep_step,
-            sweep_frames=o.sweep_frames if sweep else 0, focus=self.lost_at,
+            sweep_frames=o.sweep_frames if sweep else 0,
+            focus=self.lost_at + (self._search_places() if whole else ()),
         )  # fmt: skip
         if sweep:
             self._sweep_step += 1
@@ -179,6 +195,100 @@ class PersonStream:
         gone = lost_regions(prior, poses.regions)
         self.lost = len(gone) > 0 or (prior is not None and len(poses) < len(prior))
         self.lost_at = tuple((float(r[0]), float(r[1]), float(r[2])) for r in gone)
+        if self.follow and self.options.search_frames:
+            self._update_searches(prior, poses.regions, gone)
+            if prior is not None:
+                self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
+
+    def _search_places(self) -> tuple[tuple[float, float, float], ...]:
+        return tuple((float(r[0]), float(r[1]), float(r[2])) for r in self.searches)
+
+    def _update_searches(
+        self, prior: np.ndarray | None, kept: np.ndarray | None, gone: np.ndarray
+    ) -> None:
+        """Move the searches on by their velocity and age them; drop those that found
+        someone (more people near them than in the previous frame) or ran out; add one where
+        a person followed for the ``SEARCH_HISTORY`` frames before vanished beside someone
+        still followed (``gone``: those lost with nobody near, whom the next frame's focus
+        already looks for)."""
+        left = self.search_left - 1
+        keep = (left > 0) & ~more_people_near(self.searches, prior, kept)
+        moved = self.searches[keep].copy()
+        moved[:, :2] += moved[:, 4:6]
+        hidden = [r for r in vanished_regions(prior, kept)
+                  if not any(np.array_equal(r, g) for g in gone)]  # fmt: skip
+        # r is where the person was a frame before this one: the next plan wants two on
+        fresh = [np.concatenate([r[:2] + 2 * v, r[2:], v])
+                 for r in hidden if (v := walked(r, self.history)) is not None]  # fmt: skip
+        self.searches = np.concatenate([np.reshape(fresh, (-1, 6)), moved])
+        self.search_left = np.concatenate(
+            [np.full(len(fresh), self.options.search_frames, np.int64), left[keep]]
+        )
+
+
+SEARCH_HISTORY = 6  # frames a person must have been followed to be searched for
+SEARCH_SKIP = 2  # latest frames left out of its velocity (a person being hidden drifts)
+
+
+def walked(
+    region: np.ndarray, history: Sequence[np.ndarray], near: float = 0.5
+) -> np.ndarray | None:
+    """The velocity (vx, vy) px per frame of the person whose region (4,) this is, over the
+    ``SEARCH_HISTORY`` frames before (history: their regions, latest first), following the
+    nearest region back frame by frame (centres within ``near`` × its side), leaving out the
+    ``SEARCH_SKIP`` latest (while being hidden, a region drifts towards what is still in
+    sight); None when the person was not followed for that long."""
+    if len(history) < SEARCH_HISTORY:
+        return None
+    centres = [np.asarray(region[:2], np.float64)]
+    for regions in history[:SEARCH_HISTORY]:
+        if len(regions) == 0:
+            return None
+        d = np.linalg.norm(regions[:, :2] - centres[-1], axis=1)
+        k = int(np.argmin(d))
+        if d[k] >= near * region[2]:
+            return None
+        centres.append(regions[k, :2])
+    return np.asarray((centres[SEARCH_SKIP] - centres[-1]) / (SEARCH_HISTORY - SEARCH_SKIP))
+
+
+def more_people_near(
+    places: np.ndarray, prior: np.ndarray | None, kept: np.ndarray | None, near: float = 0.5
+) -> np.ndarray:
+    """(N,) bool: whether more of the kept regions (K, 4) than of the prior ones (Q, 4) have
+    their centre within ``near`` × the place's side of each place's centre (N, ≥ 3): someone
+    was found there (the person who was hidden, beside the one who hid them)."""
+
+    def count(regions: np.ndarray | None) -> np.ndarray:
+        if regions is None or len(regions) == 0 or len(places) == 0:
+            return np.zeros(len(places), np.int64)
+        d = np.linalg.norm(places[:, None, :2] - np.asarray(regions)[None, :, :2], axis=-1)
+        return np.asarray((d < near * places[:, 2:3]).sum(axis=1))
+
+    return np.asarray(count(kept) > count(prior))
+
+
+def vanished_regions(
+    prior: np.ndarray | None, kept: np.ndarray | None, near: float = 0.5
+) -> np.ndarray:
+    """Rows of prior (Q, 4) regions left without a kept region (K, 4) when each kept region
+    stands for at most one prior one (nearest pairs first, centres within ``near`` × the
+    prior side): the people followed into a frame and not found, also where someone else
+    (the person they walked behind) is still close by, unlike ``lost_regions``."""
+    if prior is None or len(prior) == 0:
+        return np.zeros((0, 4))
+    prior = np.asarray(prior, np.float64)
+    if kept is None or len(kept) == 0:
+        return prior
+    d = np.linalg.norm(prior[:, None, :2] - np.asarray(kept)[None, :, :2], axis=-1)  # (Q, K)
+    d = np.where(d < near * prior[:, 2:3], d, np.inf)
+    paired, taken = np.zeros(len(prior), bool), np.zeros(d.shape[1], bool)
+    for q, k in zip(*np.unravel_index(np.argsort(d, axis=None), d.shape), strict=True):
+        if not np.isfinite(d[q, k]):
+            break
+        if not (paired[q] or taken[k]):
+            paired[q] = taken[k] = True
+    return prior[~paired]
 
 
 def lost_regions(

@@ -180,6 +180,7 @@ def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonS
             whole_every=defaults.whole_every if whole is None else whole,
             sweep_frames=defaults.sweep_frames if sweep is None else sweep,
             sweep_max_frames=defaults.sweep_max_frames,
+            search_frames=defaults.search_frames,
         )
     )
 
