@@ -93,3 +93,18 @@ def test_no_search_when_turned_off_or_per_frame() -> None:
     for stream in (PersonStream(ScheduleOptions(search_frames=0)), PersonStream(follow=False)):
         _hide_the_walker(stream)
         assert len(stream.searches) == 0
+
+
+def test_the_worker_setting_reaches_each_session_stream(monkeypatch) -> None:
+    from xnect.settings import Settings
+    from xnect.wire import SessionOptions
+    from xnect.worker.stage3 import person_stream
+
+    monkeypatch.setenv("XNECT_PROPOSAL_SEARCH_FRAMES", "4")
+    defaults = ScheduleOptions.from_settings(Settings())
+    assert defaults.search_frames == 4
+    assert person_stream(defaults, SessionOptions()).options.search_frames == 4
+    monkeypatch.setenv("XNECT_PROPOSAL_SEARCH_FRAMES", "0")
+    stream = person_stream(ScheduleOptions.from_settings(Settings()), SessionOptions())
+    _hide_the_walker(stream)
+    assert len(stream.searches) == 0
