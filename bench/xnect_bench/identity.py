@@ -90,13 +90,9 @@ def walkers(
     far, near = 0.4 * h, 0.97 * h
     out = []
     for i in range(count):
-        picture, kp = pool[i % len(pool)]
         foot = far + (near - far) * (i + rng.uniform(0.2, 0.8)) / count
         tall = heights[0] + (heights[1] - heights[0]) * (foot - far) / (near - far)
-        s = tall / picture.shape[0]
-        pic = cv2.resize(picture, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        k = np.asarray(kp, float).copy()
-        k[:, :2] *= s
+        pic, k = scaled(*pool[i % len(pool)], tall)
         step = rng.uniform(1.1, 1.7) / fps * tall / BODY_M
         if rng.random() < 0.5:  # walking left: mirrored, entering from the right
             pic = np.ascontiguousarray(pic[:, ::-1])
@@ -108,6 +104,16 @@ def walkers(
         start = int(rng.uniform(0, 0.5) * frames) if i >= 2 else 0
         out.append(Walker(pic, k, foot, x0, start, step))
     return out
+
+
+def scaled(
+    picture: np.ndarray, keypoints: np.ndarray, tall: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A person's picture (h, w, 3) and keypoints (17, 3) in it, scaled to ``tall`` px high."""
+    s = tall / picture.shape[0]
+    k = np.asarray(keypoints, float).copy()
+    k[:, :2] *= s
+    return cv2.resize(picture, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), k
 
 
 def background(size: tuple[int, int], seed: int = 0) -> np.ndarray:
@@ -276,11 +282,10 @@ def run(
     scene = walkers(person_pool(data), count, size, heights, frames, fps, seed)
     bg = background(size, seed)
     poses, ms = stage12(estimator, scene, bg, frames, fps)
-    truths = [truth for _, truth in video(scene, bg, frames, fps)]
-    photos = [
-        estimator.estimate([frame])[0] if t % every == every // 2 else None
-        for t, (frame, _) in enumerate(video(scene, bg, frames, fps))
-    ]
+    truths, photos = [], []
+    for t, (frame, truth) in enumerate(video(scene, bg, frames, fps)):
+        truths.append(truth)
+        photos.append(estimator.estimate([frame])[0] if t % every == every // 2 else None)
     sampled = [p if q is not None else None for p, q in zip(poses, photos, strict=True)]
     return {
         "walkers": count, "size": list(size), "picture_heights_px": list(heights),

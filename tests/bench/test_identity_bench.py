@@ -4,7 +4,6 @@ crossing, Stage I–III keeping both people's ids."""
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
 from xnect.evaluation import oks
@@ -22,11 +21,7 @@ def pool(shared_data: Path) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def _walker(pool: Any, k: int, tall: float, foot: float, x0: float, speed: float) -> Any:
     """Pool person k scaled to a picture ``tall`` px high, standing at ``foot``, at x0."""
-    picture, kp = pool[k]
-    s = tall / picture.shape[0]
-    keypoints = np.asarray(kp, float).copy()
-    keypoints[:, :2] *= s
-    pic = cv2.resize(picture, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    pic, keypoints = identity.scaled(*pool[k], tall)
     return identity.Walker(pic, keypoints, foot, x0, 0, speed)
 
 

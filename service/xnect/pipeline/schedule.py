@@ -196,27 +196,25 @@ class PersonStream:
         self.lost = len(gone) > 0 or (prior is not None and len(poses) < len(prior))
         self.lost_at = tuple((float(r[0]), float(r[1]), float(r[2])) for r in gone)
         if self.follow and self.options.search_frames:
-            self._update_searches(prior, poses.regions, gone)
+            self._update_searches(prior, poses.regions)
             if prior is not None:
                 self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
 
     def _search_places(self) -> tuple[tuple[float, float, float], ...]:
         return tuple((float(r[0]), float(r[1]), float(r[2])) for r in self.searches)
 
-    def _update_searches(
-        self, prior: np.ndarray | None, kept: np.ndarray | None, gone: np.ndarray
-    ) -> None:
+    def _update_searches(self, prior: np.ndarray | None, kept: np.ndarray | None) -> None:
         """Move the searches on by their velocity and age them; drop those that found
         someone (more people near them than in the previous frame) or ran out; add one where
         a person followed for the ``SEARCH_HISTORY`` frames before vanished beside someone
-        still followed (``gone``: those lost with nobody near, whom the next frame's focus
-        already looks for)."""
+        still followed (one lost with nobody near is ``lost_regions``', whom the next frame's
+        focus already looks for)."""
         left = self.search_left - 1
         keep = (left > 0) & ~more_people_near(self.searches, prior, kept)
         moved = self.searches[keep].copy()
         moved[:, :2] += moved[:, 4:6]
-        hidden = [r for r in vanished_regions(prior, kept)
-                  if not any(np.array_equal(r, g) for g in gone)]  # fmt: skip
+        vanished = vanished_regions(prior, kept)
+        hidden = vanished[someone_near(vanished, kept)]
         # r is where the person was a frame before this one: the next plan wants two on
         fresh = [np.concatenate([r[:2] + 2 * v, r[2:], v])
                  for r in hidden if (v := walked(r, self.history)) is not None]  # fmt: skip
@@ -298,7 +296,14 @@ def lost_regions(
     ``near`` × the prior side of theirs: the people followed into a frame and not found."""
     if prior is None or len(prior) == 0:
         return np.zeros((0, 4))
-    if kept is None or len(kept) == 0:
-        return np.asarray(prior)
-    d = np.linalg.norm(prior[:, None, :2] - kept[None, :, :2], axis=-1)
-    return np.asarray(prior[~(d < near * prior[:, 2:3]).any(axis=1)])
+    prior = np.asarray(prior)
+    return prior[~someone_near(prior, kept, near)]
+
+
+def someone_near(regions: np.ndarray, kept: np.ndarray | None, near: float = 0.5) -> np.ndarray:
+    """(Q,) bool: whether some kept region (K, 4) has its centre within ``near`` × the side
+    of each of regions (Q, 4) of theirs."""
+    if kept is None or len(kept) == 0 or len(regions) == 0:
+        return np.zeros(len(regions), bool)
+    d = np.linalg.norm(regions[:, None, :2] - np.asarray(kept)[None, :, :2], axis=-1)
+    return np.asarray((d < near * regions[:, 2:3]).any(axis=1))

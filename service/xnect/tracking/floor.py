@@ -244,9 +244,7 @@ class FloorEstimator:
         self._frames += 1
         plane = self.floor.plane
         if self.given is not None:
-            feet, _ = kernels.planted_feet(positions, FOOT_JOINTS, FOOT_HEIGHTS, plane.up,
-                                           plane.camera_height)  # fmt: skip
-            return feet
+            return planted_feet(positions, plane)[0]
         feet, n = kernels.floor_evidence(
             positions, seen, _ANKLES, tracked, FOOT_JOINTS, FOOT_HEIGHTS, plane.up,
             plane.camera_height, ids, self._points, self._offsets, self._people, self._sum,
