@@ -95,7 +95,8 @@ def run(
     covered = np.array([x for r in rows for x in r["missed_covered"]], bool)
     schedule = {"whole_every": options.whole_every, "sweep_frames": options.sweep_frames,
                 "sweep_max_frames": options.sweep_max_frames,
-                "search_frames": options.search_frames}  # fmt: skip
+                "search_frames": options.search_frames,
+                "quiet_frames": options.quiet_frames}  # fmt: skip
     return {
         "frames": len(frames),
         "checked_frames": len(rows),

@@ -178,10 +178,8 @@ def _paste(canvas: np.ndarray, person: np.ndarray, x: int, y: int) -> None:
         canvas[y : y + h, x0:x1] = person[:, x0 - x : x1 - x]
 
 
-def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_data: Path) -> None:
-    """A tracked 640×480 stream follows one person; a second walks in from the left at 10 px
-    per frame (30 fps: 0.3 m/s at this scale). Once fully inside the frame it is found within
-    3 frames, although the whole-frame proposal runs only every 3rd frame."""
+def _h36m_people(shared_data: Path, height: int) -> list[np.ndarray]:
+    """The first two Human3.6M people, cropped with a margin and scaled to ``height`` px."""
     ann = json.loads((shared_data / "h36m" / "annotations.json").read_text())
     crops = []
     for f in ann["frames"][:2]:
@@ -189,9 +187,20 @@ def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_d
         xy = np.asarray(f["joints_2d"], float)
         lo, hi = xy.min(0) - 60, xy.max(0) + 60
         crop = image[int(max(lo[1], 0)) : int(hi[1]), int(max(lo[0], 0)) : int(hi[0])]
-        s = 300 / crop.shape[0]
-        crops.append(cv2.resize(crop, (round(crop.shape[1] * s), 300)))
-    stay, walker = crops
+        s = height / crop.shape[0]
+        crops.append(cv2.resize(crop, (round(crop.shape[1] * s), height)))
+    return crops
+
+
+@pytest.mark.parametrize("motion", [False, True], ids=["schedule", "motion"])
+def test_a_person_who_walks_in_is_found_within_3_frames(
+    estimator: Any, shared_data: Path, motion: bool
+) -> None:
+    """A tracked 640×480 stream follows one person; a second walks in from the left at 10 px
+    per frame (30 fps: 0.3 m/s at this scale). Once fully inside the frame it is found within
+    3 frames, although the whole-frame proposal runs only every 3rd frame; with the motion
+    rule (the stream sees the frames) as without it."""
+    stay, walker = _h36m_people(shared_data, 300)
     stream = PersonStream()
     entered = found = None
     for i in range(60):
@@ -199,7 +208,7 @@ def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_d
         _paste(frame, stay, 400, 100)
         x = -walker.shape[1] + 10 * i
         _paste(frame, walker, x, 120)
-        prior, plan = stream.next()
+        prior, plan = stream.next(frame if motion else None)
         (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
         stream.update(poses)
         if entered is None and x >= 0:
@@ -212,6 +221,40 @@ def test_a_person_who_walks_in_is_found_within_3_frames(estimator: Any, shared_d
     assert found is not None, "the walker was never found"
     print(f"inside the frame at frame {entered}, found at frame {found}")
     assert found - entered < 3
+
+
+def test_a_small_person_who_walks_in_late_is_found_where_it_moves(
+    estimator: Any, shared_data: Path
+) -> None:
+    """A still 640×480 stream has followed one person for 90 frames (the sweep has backed
+    off); then a person 110 px tall, too small for the glance, walks in from the left at 4 px
+    a frame. The motion outside the followed person gets a native-scale tile: it is found
+    within ``MOTION_REST`` frames of being wholly inside."""
+    from xnect.pipeline.schedule import MOTION_REST
+
+    stay, walker = _h36m_people(shared_data, 300)
+    walker = _h36m_people(shared_data, 110)[1]
+    stream = PersonStream()
+    entered = found = None
+    for i in range(200):
+        frame = np.full((480, 640, 3), 90, np.uint8)
+        _paste(frame, stay, 400, 100)
+        x = -walker.shape[1] + 4 * max(i - 90, 0)
+        _paste(frame, walker, x, 300)
+        prior, plan = stream.next(frame)
+        (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
+        stream.update(poses)
+        if entered is None and x >= 0:
+            entered = i
+        centre = x + walker.shape[1] / 2
+        near = np.abs(poses.joints_2d[:, 0, 0] - centre) < 40
+        if entered is not None and bool(near.any()):
+            found = i
+            break
+    assert entered is not None, "the walker never got inside the frame"
+    assert found is not None, "the walker was never found"
+    print(f"inside the frame at frame {entered}, found at frame {found}")
+    assert found - entered <= MOTION_REST
 
 
 def test_a_lost_person_is_looked_for_where_it_was() -> None:

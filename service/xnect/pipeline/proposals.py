@@ -165,6 +165,20 @@ def overlapping(tiles: np.ndarray, places: np.ndarray) -> np.ndarray:
     return np.asarray(np.any(np.all(hit, axis=-1), axis=1))
 
 
+def best_tiles(tiles: np.ndarray, places: np.ndarray) -> np.ndarray:
+    """(N,) index of the tile (T, 4) x0, y0, x1, y1 px that holds most of each place's square
+    (places (N, ≥ 3) centre x, centre y, side px), the nearest centre among equals."""
+    lo, hi = (corner[0] for corner in _squares(places))  # (N, 2) each
+    w = np.clip(np.minimum(hi[:, None, 0], tiles[None, :, 2])
+                - np.maximum(lo[:, None, 0], tiles[None, :, 0]), 0, None)  # fmt: skip
+    h = np.clip(np.minimum(hi[:, None, 1], tiles[None, :, 3])
+                - np.maximum(lo[:, None, 1], tiles[None, :, 1]), 0, None)  # fmt: skip
+    centres = (tiles[:, :2] + tiles[:, 2:4]) / 2
+    d = np.linalg.norm(places[:, None, :2] - centres[None], axis=-1)
+    score = np.round(w * h, 6) - 1e-9 * d  # overlap first, nearness breaks ties
+    return np.asarray(np.argmax(score, axis=1), np.int64)
+
+
 def shifted(people: MoveNetPeople, dx: float, dy: float) -> MoveNetPeople:
     """``people`` found in a tile whose top-left corner is (dx, dy) px, in frame pixels."""
     d = np.array([dx, dy], np.float32)
@@ -214,6 +228,8 @@ class PersonProposer:
         if plan.focus and len(grid):
             near = np.flatnonzero(overlapping(grid, np.asarray(plan.focus, dtype=np.float64)))
             chosen = np.union1d(chosen, near)
+        if plan.moved and len(grid):
+            chosen = np.union1d(chosen, best_tiles(grid, np.asarray(plan.moved, np.float64)))
         for t in chosen:
             x0, y0, x1, y1 = (int(v) for v in grid[t])
             passes.append((np.ascontiguousarray(frame_bgr[y0:y1, x0:x1]), o.tile, x0, y0))

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from xnect.pipeline import motion
 from xnect.pipeline.types import FramePoses
 
 if TYPE_CHECKING:
@@ -28,14 +29,16 @@ class ProposalPlan:
     (0: no tiles), which runs at most one tile per frame: tile t with t ≡ sweep (mod P),
     P = max(sweep_frames, tile count); focus: regions (centre x, centre y, side px) where
     someone was just lost: every tile that overlaps one also runs (small people lost between
-    sweeps are looked for where they were). ``FULL`` runs everything (a photo, a stream's
-    first frame)."""
+    sweeps are looked for where they were); moved: places (centre x, centre y, side px) where
+    the frame changed outside the followed people: the one tile that best holds each runs.
+    ``FULL`` runs everything (a photo, a stream's first frame)."""
 
     whole: bool
     glance: bool = False
     sweep: int | None = None
     sweep_frames: int = 0
     focus: tuple[tuple[float, float, float], ...] = ()
+    moved: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.sweep is not None and (self.sweep < 0 or self.sweep_frames < 0):
@@ -46,7 +49,8 @@ class ProposalPlan:
     @property
     def looks(self) -> bool:
         """Whether the plan runs any pass at all."""
-        return self.whole or self.sweep is None or self.sweep_frames > 0 or bool(self.focus)
+        return (self.whole or self.sweep is None or self.sweep_frames > 0 or bool(self.focus)
+                or bool(self.moved))  # fmt: skip
 
     def tiles(self, count: int) -> range:
         """Indices of the tiles this plan runs out of ``count``."""
@@ -86,6 +90,14 @@ class ScheduleOptions:
       the tiles around where that person should be by now (their region moved on at the
       speed it had) run with every glance for ``search_frames`` frames (0: never), until
       someone new is found there: people passing behind others are found as they come out.
+    - when the frame is given to ``PersonStream.next``, the glance and the sweep steps run only
+      while something moves outside the followed people (``motion``: a thumbnail of the
+      frame against the previous one's), and at least once every ``quiet_frames`` frames
+      (0: always, as without frames). Where something moves, the sweep's frames take turns
+      between its step and the tile that best holds the largest such place (a place looked
+      at rests ``MOTION_REST`` frames); both count as the sweep's steps for its back-off.
+      While the camera moves (motion all over the frame) the rule waits. Nobody walks in, or
+      out from behind someone, without moving.
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed.
@@ -96,14 +108,16 @@ class ScheduleOptions:
     every_frame: bool = False
     sweep_max_frames: int = 120
     search_frames: int = 15
+    quiet_frames: int = 30
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
         """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``,
-        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``)."""
+        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``, ``_QUIET_FRAMES``)."""
         return cls(settings.proposal_whole_every, settings.proposal_sweep_frames,
                    sweep_max_frames=settings.proposal_sweep_max_frames,
-                   search_frames=settings.proposal_search_frames)  # fmt: skip
+                   search_frames=settings.proposal_search_frames,
+                   quiet_frames=settings.proposal_quiet_frames)  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
@@ -114,6 +128,8 @@ class ScheduleOptions:
             raise ValueError(f"sweep_max_frames: expected ≥ 0, got {self.sweep_max_frames}")
         if self.search_frames < 0:
             raise ValueError(f"search_frames: expected ≥ 0, got {self.search_frames}")
+        if self.quiet_frames < 0:
+            raise ValueError(f"quiet_frames: expected ≥ 0, got {self.quiet_frames}")
 
 
 class PersonStream:
@@ -144,25 +160,44 @@ class PersonStream:
         self.search_left = np.zeros(0, np.int64)
         self.history: list[np.ndarray] = []
         self._sweep_step = 1  # sweep steps so far, the first frame's full pass counted as one
+        self._steps = 1  # the same with the looks at moving places
         self._found_in_sweep = False
+        self.thumb: np.ndarray | None = None  # the previous frame's (motion.thumbnail)
+        self._looked = 0  # the last frame whose plan ran a glance or a sweep step
+        # moving places that showed nobody: (cx, cy, side) px, and the frame they rest until
+        self._resting = np.zeros((0, 4))
+        self._moved_last = False  # whether the sweep's last frame went to a moving place
 
-    def next(self) -> tuple[np.ndarray | None, ProposalPlan]:
-        """This frame's prior regions ((Q, 4) or None) and proposal plan."""
+    def next(self, frame: np.ndarray | None = None) -> tuple[np.ndarray | None, ProposalPlan]:
+        """This frame's prior regions ((Q, 4) or None) and proposal plan. frame: the frame
+        itself (H, W, 3) BGR uint8, for the motion rule of ``ScheduleOptions``; without it
+        every glance and sweep step runs on its schedule."""
         o, i = self.options, self.frame
         self.frame += 1
+        moved = self._moved(frame, i)
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
-        whole = search or i % o.whole_every == 0
-        sweep = o.sweep_frames > 0 and i % self.backoff == 0
+        quiet = (moved is not None and len(moved) == 0 and not search and len(self.searches) == 0
+                 and i - self._looked < o.quiet_frames)  # fmt: skip
+        whole = search or (i % o.whole_every == 0 and not quiet)
+        # A frame of the sweep's runs one native-scale tile: where something moved, or the
+        # sweep's step; the two take turns (a camera that moves makes motion everywhere).
+        step = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
+        place = self._place_to_look(moved, i) if step and not self._moved_last else ()
+        self._moved_last = bool(place) if step else self._moved_last
+        sweep = step and not place
+        if whole or sweep:
+            self._looked = i
         plan = ProposalPlan(
             whole=whole, glance=whole and not search, sweep=self._sweep_step,
             sweep_frames=o.sweep_frames if sweep else 0,
-            focus=self.lost_at + (self._search_places() if whole else ()),
+            focus=self.lost_at + (self._search_places() if whole else ()), moved=place,
         )  # fmt: skip
-        if sweep:
-            self._sweep_step += 1
-            if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
+        if step:  # a look at a moving place is a step too: it backs off the same way
+            self._sweep_step += int(sweep)
+            self._steps += 1
+            if self._steps % o.sweep_frames == 0:  # a sweep's worth of steps
                 if not self._found_in_sweep and self.sweep_period * 2 <= o.sweep_max_frames:
                     self.backoff *= 2  # nobody new: sweep half as often
                 self._found_in_sweep = False
@@ -173,7 +208,7 @@ class PersonStream:
     ) -> FramePoses:
         """Stage I/II of the stream's next frame (H, W, 3) BGR: its priors and plan, then
         ``update``."""
-        prior, plan = self.next()
+        prior, plan = self.next(frame)
         (poses,) = estimator.estimate([frame], timings, [prior], [plan])
         self.update(poses)
         return poses
@@ -200,6 +235,39 @@ class PersonStream:
             if prior is not None:
                 self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
 
+    def _moved(self, frame: np.ndarray | None, i: int) -> np.ndarray | None:
+        """(K, 3) places where this frame moved outside the followed regions (largest
+        first), the frame's thumbnail kept for the next; None without a frame or the rule,
+        or where the camera moved (``motion.camera_moved``: the frame says nothing then)."""
+        if frame is None or not self.follow or self.options.quiet_frames == 0:
+            return None
+        thumb = motion.thumbnail(frame)
+        previous, self.thumb = self.thumb, thumb
+        if previous is None:
+            return np.zeros((0, 3))
+        size = (frame.shape[1], frame.shape[0])
+        mask = motion.unexplained_motion(previous, thumb, self.regions, size)
+        places = motion.moving_places(mask, size)
+        return None if motion.camera_moved(mask, places) else places
+
+    def _place_to_look(
+        self, moved: np.ndarray | None, i: int
+    ) -> tuple[tuple[float, float, float], ...]:
+        """The largest moving place not resting (one a tile looked at in the last
+        ``MOTION_REST`` frames), which then rests; () for none."""
+        self._resting = self._resting[self._resting[:, 3] > i]
+        if moved is None or len(moved) == 0:
+            return ()
+        rest = self._resting
+        d = np.linalg.norm(moved[:, None, :2] - rest[None, :, :2], axis=-1)  # (K, R)
+        reach = 0.5 * np.maximum(np.maximum(moved[:, 2:3], rest[None, :, 2]), MOTION_REST_SIDE)
+        awake = ~(d < reach).any(axis=1)
+        if not awake.any():
+            return ()
+        place = moved[int(np.argmax(awake))]
+        self._resting = np.concatenate([self._resting, [[*place, i + MOTION_REST]]])
+        return ((float(place[0]), float(place[1]), float(place[2])),)
+
     def _search_places(self) -> tuple[tuple[float, float, float], ...]:
         return tuple((float(r[0]), float(r[1]), float(r[2])) for r in self.searches)
 
@@ -224,6 +292,8 @@ class PersonStream:
         )
 
 
+MOTION_REST = 8  # frames a moving place that was looked at waits before another look
+MOTION_REST_SIDE = 192.0  # px: a place within half of this of a resting one's centre rests too
 SEARCH_HISTORY = 6  # frames a person must have been followed to be searched for
 SEARCH_SKIP = 2  # latest frames left out of its velocity (a person being hidden drifts)
 

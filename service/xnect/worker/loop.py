@@ -188,7 +188,7 @@ class InferenceLoop:
     ) -> None:
         t0 = time.monotonic()
         timings = StageTimings()
-        priors, plans = zip(*(s.stream.next() for s, _ in batch), strict=True)
+        priors, plans = zip(*(s.stream.next(f.image) for s, f in batch), strict=True)
         try:
             poses = estimator.estimate([f.image for _, f in batch], timings, priors, plans)
         except Exception as exc:

@@ -181,6 +181,7 @@ def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonS
             sweep_frames=defaults.sweep_frames if sweep is None else sweep,
             sweep_max_frames=defaults.sweep_max_frames,
             search_frames=defaults.search_frames,
+            quiet_frames=defaults.quiet_frames,
         )
     )
 

@@ -1,0 +1,188 @@
+"""Motion outside the followed people (``pipeline.motion``) and the schedule's rule on it: a
+still stream looks for newcomers only now and then, a moving place outside everyone
+followed gets a native-scale tile at once."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from xnect.pipeline import motion
+from xnect.pipeline.proposals import ProposalOptions, best_tiles, tile_grid
+from xnect.pipeline.schedule import FULL, MOTION_REST, PersonStream, ScheduleOptions
+
+
+def _frame(blobs: list[tuple[int, int, int]], size: tuple[int, int] = (640, 480)) -> np.ndarray:
+    """A grey BGR frame with white squares (x, y, side px)."""
+    w, h = size
+    frame = np.full((h, w, 3), 90, np.uint8)
+    for x, y, side in blobs:
+        frame[y : y + side, x : x + side] = 250
+    return frame
+
+
+def test_a_thumbnail_is_grey_with_a_long_side_of_160() -> None:
+    assert motion.thumbnail(_frame([], (1280, 720))).shape == (90, 160)
+    assert motion.thumbnail(_frame([], (640, 480))).shape == (120, 160)
+    assert motion.thumbnail(_frame([], (120, 80))).shape == (80, 120)  # small frames keep size
+    assert motion.thumbnail(_frame([])).dtype == np.uint8
+
+
+def test_motion_inside_a_followed_region_is_explained() -> None:
+    size = (640, 480)
+    before = motion.thumbnail(_frame([(100, 100, 40)]))
+    after = motion.thumbnail(_frame([(120, 100, 40)]))
+    assert motion.unexplained_motion(before, after, None, size).sum() > 0
+    region = np.array([[130.0, 120.0, 80.0, 0.0]])  # the square moved inside this region
+    assert motion.unexplained_motion(before, after, region, size).sum() == 0
+    elsewhere = np.array([[500.0, 300.0, 80.0, 0.0]])
+    assert motion.unexplained_motion(before, after, elsewhere, size).sum() > 0
+    assert motion.unexplained_motion(before, after[:-1], None, size).sum() == 0  # a new size
+    # noise below the level is no motion
+    noisy = np.clip(before.astype(int) + 5, 0, 255).astype(np.uint8)
+    assert motion.unexplained_motion(before, noisy, None, size).sum() == 0
+
+
+def test_moving_places_are_blobs_in_frame_pixels_largest_first() -> None:
+    size = (640, 480)
+    before = motion.thumbnail(_frame([]))
+    after = motion.thumbnail(_frame([(400, 200, 40), (100, 60, 80), (600, 400, 4)]))
+    places = motion.moving_places(motion.unexplained_motion(before, after, None, size), size)
+    assert places.shape == (2, 3)  # the 4 px square is a thumbnail pixel: too small
+    np.testing.assert_allclose(places[0], [140.0, 100.0, 80.0], atol=4.0)
+    np.testing.assert_allclose(places[1], [420.0, 220.0, 40.0], atol=4.0)
+    assert motion.moving_places(np.zeros((120, 160), bool), size).shape == (0, 3)
+
+
+def test_the_best_tile_holds_most_of_a_place() -> None:
+    grid = tile_grid(1280, 720, ProposalOptions())
+    places = np.array([[128.0, 128.0, 60.0], [1200.0, 650.0, 40.0]])
+    best = best_tiles(grid, places)
+    for (cx, cy, side), t in zip(places, best, strict=True):
+        x0, y0, x1, y1 = grid[t]
+        assert x0 <= cx - side / 2 and cx + side / 2 <= x1
+        assert y0 <= cy - side / 2 and cy + side / 2 <= y1
+
+
+def _poses(regions: np.ndarray) -> Any:
+    return type("P", (), {"regions": regions, "__len__": lambda self: len(regions)})()
+
+
+FOLLOWED = np.array([[320.0, 240.0, 200.0, 0.0]])
+
+
+def test_a_still_stream_looks_once_per_quiet_frames() -> None:
+    """The same frame again and again, its one person followed: after the first frame, the
+    glance and the sweep run once per ``quiet_frames`` frames; without frames (or with
+    ``quiet_frames`` 0) on their schedule."""
+    frame = _frame([(300, 200, 60)])
+
+    def looks(stream: PersonStream, give_frame: bool) -> list[int]:
+        out = []
+        for i in range(90):
+            _, plan = stream.next(frame if give_frame else None)
+            if i > 0 and plan.looks:
+                out.append(i)
+            stream.update(_poses(FOLLOWED))
+        return out
+
+    options = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30)
+    assert looks(PersonStream(options), True) == [30, 60]
+    every = looks(PersonStream(options), False)
+    assert [i for i in every if i % 3 == 0] == list(range(3, 90, 3))
+    off = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=0)
+    assert looks(PersonStream(off), True) == every
+
+
+def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
+    """Something moves outside the followed person: that frame's plan looks there (and no
+    sweep step), the glance runs on its frames; the place rests ``MOTION_REST`` frames
+    before another look (the sweep's steps in between); motion inside the followed region
+    is no reason to look."""
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30))
+    stream.next(_frame([]))
+    stream.update(_poses(FOLLOWED))
+    plans = []
+    for i in range(1, 25):
+        x = 20 + 2 * i  # a small square walking in on the left, outside the followed region
+        _, plan = stream.next(_frame([(x, 40, 30)]))
+        plans.append(plan)
+        stream.update(_poses(FOLLOWED))
+    looked = [i for i, p in enumerate(plans, start=1) if p.moved]
+    assert looked[:2] == [1, 1 + MOTION_REST] and np.all(np.diff(looked) >= MOTION_REST)
+    assert all(p.sweep_frames == 0 for p in plans if p.moved)
+    assert all(p.sweep_frames > 0 for p in plans[1 : MOTION_REST - 1])
+    ((cx, cy, side),) = plans[0].moved
+    assert 20 <= cx <= 90 and 30 <= cy <= 80 and side < 60
+    assert [i for i, p in enumerate(plans, start=1) if p.whole] == list(range(3, 25, 3))
+
+    inside = PersonStream(ScheduleOptions(quiet_frames=30))
+    inside.next(_frame([]))
+    inside.update(_poses(FOLLOWED))
+    for i in range(1, 20):  # the followed person moves inside their region
+        _, plan = inside.next(_frame([(280 + 2 * (i % 4), 200, 60)]))
+        assert not plan.moved and not plan.looks
+        inside.update(_poses(FOLLOWED))
+
+
+def test_a_lost_person_is_looked_for_in_a_still_stream() -> None:
+    """Losing someone is always a reason to look, motion or not."""
+    stream = PersonStream(ScheduleOptions(quiet_frames=30))
+    frame = _frame([])
+    assert stream.next(frame)[1] == FULL
+    two = np.array([[100.0, 100.0, 80.0, 0.0], [500.0, 300.0, 80.0, 0.0]])
+    stream.update(_poses(two))
+    stream.next(frame)
+    stream.update(_poses(two[:1]))
+    _, plan = stream.next(frame)
+    assert plan.whole and not plan.glance and plan.focus == ((500.0, 300.0, 80.0),)
+
+
+def test_the_worker_setting_reaches_each_session_stream(monkeypatch) -> None:
+    from xnect.settings import Settings
+    from xnect.wire import SessionOptions
+    from xnect.worker.stage3 import person_stream
+
+    monkeypatch.setenv("XNECT_PROPOSAL_QUIET_FRAMES", "7")
+    defaults = ScheduleOptions.from_settings(Settings())
+    assert defaults.quiet_frames == 7
+    assert person_stream(defaults, SessionOptions()).options.quiet_frames == 7
+    frame = _frame([])
+
+    def plans(stream: PersonStream) -> list[Any]:
+        out = []
+        for _ in range(8):
+            out.append(stream.next(frame)[1])
+            stream.update(_poses(FOLLOWED))
+        return out[1:]
+
+    assert not any(p.looks for p in plans(person_stream(defaults, SessionOptions()))[:6])
+    monkeypatch.setenv("XNECT_PROPOSAL_QUIET_FRAMES", "0")
+    stream = person_stream(ScheduleOptions.from_settings(Settings()), SessionOptions())
+    on_schedule = plans(stream)  # the sweep's steps on every frame, the glance every 3rd
+    assert all(p.sweep_frames > 0 for p in on_schedule) and on_schedule[2].whole
+
+
+def test_motion_all_over_the_frame_is_the_camera_moving() -> None:
+    """A camera that pans moves everything: the rule waits (the schedule runs as without
+    frames); one mover in a still frame is no camera motion."""
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 255, (480, 700, 3), dtype=np.uint8)
+    size = (640, 480)
+    before, after = (
+        motion.thumbnail(np.ascontiguousarray(texture[:, x : x + 640])) for x in (0, 12)
+    )
+    mask = motion.unexplained_motion(before, after, None, size)
+    assert motion.camera_moved(mask, motion.moving_places(mask, size))
+    still = motion.thumbnail(_frame([(100, 100, 40)])), motion.thumbnail(_frame([(130, 100, 40)]))
+    mask = motion.unexplained_motion(*still, None, size)
+    assert not motion.camera_moved(mask, motion.moving_places(mask, size))
+
+    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30))
+    plans = []
+    for i in range(9):
+        shifted = np.ascontiguousarray(texture[:, 6 * i : 6 * i + 640])
+        plans.append(stream.next(shifted)[1])
+        stream.update(_poses(FOLLOWED))
+    assert all(not p.moved for p in plans)
+    assert all(p.sweep_frames > 0 for p in plans[1:]) and plans[3].whole and plans[6].whole
