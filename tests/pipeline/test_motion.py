@@ -95,10 +95,9 @@ def test_a_still_stream_looks_once_per_quiet_frames() -> None:
 
 
 def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
-    """Something moves outside the followed person: that frame's plan looks there (and no
-    sweep step), the glance runs on its frames; the place rests ``MOTION_REST`` frames
-    before another look (the sweep's steps in between); motion inside the followed region
-    is no reason to look."""
+    """Something moves outside the followed person: that frame's plan looks there (beside the
+    sweep's step), the glance runs on its frames; the place rests ``MOTION_REST`` frames
+    before another look; motion inside the followed region is no reason to look."""
     stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30))
     stream.next(_frame([]))
     stream.update(_poses(FOLLOWED))
@@ -110,8 +109,7 @@ def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
         stream.update(_poses(FOLLOWED))
     looked = [i for i, p in enumerate(plans, start=1) if p.moved]
     assert looked[:2] == [1, 1 + MOTION_REST] and np.all(np.diff(looked) >= MOTION_REST)
-    assert all(p.sweep_frames == 0 for p in plans if p.moved)
-    assert all(p.sweep_frames > 0 for p in plans[1 : MOTION_REST - 1])
+    assert all(p.sweep_frames > 0 for p in plans if p.moved)  # beside the sweep's step
     ((cx, cy, side),) = plans[0].moved
     assert 20 <= cx <= 90 and 30 <= cy <= 80 and side < 60
     assert [i for i, p in enumerate(plans, start=1) if p.whole] == list(range(3, 25, 3))
@@ -157,7 +155,7 @@ def test_the_worker_setting_reaches_each_session_stream(monkeypatch) -> None:
         return out[1:]
 
     assert not any(p.looks for p in plans(person_stream(defaults, SessionOptions()))[:6])
-    monkeypatch.setenv("XNECT_PROPOSAL_QUIET_FRAMES", "0")
+    monkeypatch.delenv("XNECT_PROPOSAL_QUIET_FRAMES")  # the default: off
     stream = person_stream(ScheduleOptions.from_settings(Settings()), SessionOptions())
     on_schedule = plans(stream)  # the sweep's steps on every frame, the glance every 3rd
     assert all(p.sweep_frames > 0 for p in on_schedule) and on_schedule[2].whole

@@ -201,7 +201,7 @@ def test_a_person_who_walks_in_is_found_within_3_frames(
     3 frames, although the whole-frame proposal runs only every 3rd frame; with the motion
     rule (the stream sees the frames) as without it."""
     stay, walker = _h36m_people(shared_data, 300)
-    stream = PersonStream()
+    stream = PersonStream(ScheduleOptions(quiet_frames=30 if motion else 0))
     entered = found = None
     for i in range(60):
         frame = np.full((480, 640, 3), 90, np.uint8)
@@ -226,15 +226,16 @@ def test_a_person_who_walks_in_is_found_within_3_frames(
 def test_a_small_person_who_walks_in_late_is_found_where_it_moves(
     estimator: Any, shared_data: Path
 ) -> None:
-    """A still 640×480 stream has followed one person for 90 frames (the sweep has backed
-    off); then a person 110 px tall, too small for the glance, walks in from the left at 4 px
-    a frame. The motion outside the followed person gets a native-scale tile: it is found
-    within ``MOTION_REST`` frames of being wholly inside."""
+    """With the motion rule (``quiet_frames`` 30): a still 640×480 stream has followed one
+    person for 90 frames (the sweep has backed off); then a person 110 px tall, too small
+    for the glance, walks in from the left at 4 px a frame. The motion outside the followed
+    person gets a native-scale tile: it is found within ``MOTION_REST`` frames of being
+    wholly inside."""
     from xnect.pipeline.schedule import MOTION_REST
 
     stay, walker = _h36m_people(shared_data, 300)
     walker = _h36m_people(shared_data, 110)[1]
-    stream = PersonStream()
+    stream = PersonStream(ScheduleOptions(quiet_frames=30))
     entered = found = None
     for i in range(200):
         frame = np.full((480, 640, 3), 90, np.uint8)

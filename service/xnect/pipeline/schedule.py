@@ -93,11 +93,12 @@ class ScheduleOptions:
     - when the frame is given to ``PersonStream.next``, the glance and the sweep steps run only
       while something moves outside the followed people (``motion``: a thumbnail of the
       frame against the previous one's), and at least once every ``quiet_frames`` frames
-      (0: always, as without frames). Where something moves, the sweep's frames take turns
-      between its step and the tile that best holds the largest such place (a place looked
-      at rests ``MOTION_REST`` frames); both count as the sweep's steps for its back-off.
-      While the camera moves (motion all over the frame) the rule waits. Nobody walks in, or
-      out from behind someone, without moving.
+      (0, the default: always, as without frames; see the pipeline notes for why it is
+      off: a still room gains frame rate, crowds that walk lose people). Where something
+      moves, the sweep's frames also run the tile that best holds the largest such place (a
+      place looked at rests ``MOTION_REST`` frames; the sweep's steps and back-off stay as
+      they are). While the camera moves (motion all over the frame) the rule waits. Nobody
+      walks in, or out from behind someone, without moving.
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed.
@@ -108,7 +109,7 @@ class ScheduleOptions:
     every_frame: bool = False
     sweep_max_frames: int = 120
     search_frames: int = 15
-    quiet_frames: int = 30
+    quiet_frames: int = 0
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
@@ -160,13 +161,11 @@ class PersonStream:
         self.search_left = np.zeros(0, np.int64)
         self.history: list[np.ndarray] = []
         self._sweep_step = 1  # sweep steps so far, the first frame's full pass counted as one
-        self._steps = 1  # the same with the looks at moving places
         self._found_in_sweep = False
         self.thumb: np.ndarray | None = None  # the previous frame's (motion.thumbnail)
         self._looked = 0  # the last frame whose plan ran a glance or a sweep step
         # moving places that showed nobody: (cx, cy, side) px, and the frame they rest until
         self._resting = np.zeros((0, 4))
-        self._moved_last = False  # whether the sweep's last frame went to a moving place
 
     def next(self, frame: np.ndarray | None = None) -> tuple[np.ndarray | None, ProposalPlan]:
         """This frame's prior regions ((Q, 4) or None) and proposal plan. frame: the frame
@@ -181,12 +180,9 @@ class PersonStream:
         quiet = (moved is not None and len(moved) == 0 and not search and len(self.searches) == 0
                  and i - self._looked < o.quiet_frames)  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
-        # A frame of the sweep's runs one native-scale tile: where something moved, or the
-        # sweep's step; the two take turns (a camera that moves makes motion everywhere).
-        step = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
-        place = self._place_to_look(moved, i) if step and not self._moved_last else ()
-        self._moved_last = bool(place) if step else self._moved_last
-        sweep = step and not place
+        sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
+        # where something moves, the sweep's frames also look there (its step left as it is)
+        place = self._place_to_look(moved, i) if sweep else ()
         if whole or sweep:
             self._looked = i
         plan = ProposalPlan(
@@ -194,10 +190,9 @@ class PersonStream:
             sweep_frames=o.sweep_frames if sweep else 0,
             focus=self.lost_at + (self._search_places() if whole else ()), moved=place,
         )  # fmt: skip
-        if step:  # a look at a moving place is a step too: it backs off the same way
-            self._sweep_step += int(sweep)
-            self._steps += 1
-            if self._steps % o.sweep_frames == 0:  # a sweep's worth of steps
+        if sweep:
+            self._sweep_step += 1
+            if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
                 if not self._found_in_sweep and self.sweep_period * 2 <= o.sweep_max_frames:
                     self.backoff *= 2  # nobody new: sweep half as often
                 self._found_in_sweep = False
