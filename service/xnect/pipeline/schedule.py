@@ -162,7 +162,7 @@ class PersonStream:
         self.history: list[np.ndarray] = []
         self._sweep_step = 1  # sweep steps so far, the first frame's full pass counted as one
         self._found_in_sweep = False
-        self.thumb: np.ndarray | None = None  # the previous frame's (motion.thumbnail)
+        self._thumb: np.ndarray | None = None  # the previous frame's (motion.thumbnail)
         self._looked = 0  # the last frame whose plan ran a glance or a sweep step
         # moving places that showed nobody: (cx, cy, side) px, and the frame they rest until
         self._resting = np.zeros((0, 4))
@@ -173,7 +173,7 @@ class PersonStream:
         every glance and sweep step runs on its schedule."""
         o, i = self.options, self.frame
         self.frame += 1
-        moved = self._moved(frame, i)
+        moved = self._moved(frame)
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
@@ -230,14 +230,14 @@ class PersonStream:
             if prior is not None:
                 self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
 
-    def _moved(self, frame: np.ndarray | None, i: int) -> np.ndarray | None:
+    def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
         first), the frame's thumbnail kept for the next; None without a frame or the rule,
         or where the camera moved (``motion.camera_moved``: the frame says nothing then)."""
         if frame is None or not self.follow or self.options.quiet_frames == 0:
             return None
         thumb = motion.thumbnail(frame)
-        previous, self.thumb = self.thumb, thumb
+        previous, self._thumb = self._thumb, thumb
         if previous is None:
             return np.zeros((0, 3))
         size = (frame.shape[1], frame.shape[0])
