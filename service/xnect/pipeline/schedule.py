@@ -250,10 +250,9 @@ class PersonStream:
     ) -> tuple[tuple[float, float, float], ...]:
         """The largest moving place not resting (one a tile looked at in the last
         ``MOTION_REST`` frames), which then rests; () for none."""
-        self._resting = self._resting[self._resting[:, 3] > i]
         if moved is None or len(moved) == 0:
             return ()
-        rest = self._resting
+        self._resting = rest = self._resting[self._resting[:, 3] > i]
         d = np.linalg.norm(moved[:, None, :2] - rest[None, :, :2], axis=-1)  # (K, R)
         reach = 0.5 * np.maximum(np.maximum(moved[:, 2:3], rest[None, :, 2]), MOTION_REST_SIDE)
         awake = ~(d < reach).any(axis=1)

@@ -173,15 +173,12 @@ def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonS
     every frame (per-frame use)."""
     if not options.tracking:
         return PersonStream(ScheduleOptions(every_frame=True))
-    whole = options.proposal_whole_every
-    sweep = options.proposal_sweep_frames
+    whole, sweep = options.proposal_whole_every, options.proposal_sweep_frames
     return PersonStream(
-        ScheduleOptions(
+        dataclasses.replace(
+            defaults,
             whole_every=defaults.whole_every if whole is None else whole,
             sweep_frames=defaults.sweep_frames if sweep is None else sweep,
-            sweep_max_frames=defaults.sweep_max_frames,
-            search_frames=defaults.search_frames,
-            quiet_frames=defaults.quiet_frames,
         )
     )
 
