@@ -129,10 +129,10 @@ class Settings(BaseSettings):
         "vanished behind another person should be (0: never)",
     )  # fmt: skip
     proposal_quiet_frames: int = Field(
-        0, ge=0,
-        description="while nothing moves outside the people a tracked stream follows, its "
-        "glance and sweep run once per this many frames, and where something moves a tile "
-        "looks there (0, the default: on their schedule, motion unused)",
+        30, ge=0,
+        description="while the people a tracked stream follows stay put and nothing moves "
+        "outside them, its glance and sweep run once per this many frames, and where "
+        "something moves a tile looks there (0: on their schedule, motion unused)",
     )  # fmt: skip
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"

@@ -9,7 +9,14 @@ from typing import Any
 import numpy as np
 from xnect.pipeline import motion
 from xnect.pipeline.proposals import ProposalOptions, best_tiles, tile_grid
-from xnect.pipeline.schedule import FULL, MOTION_REST, PersonStream, ScheduleOptions
+from xnect.pipeline.schedule import (
+    FULL,
+    MOTION_REST,
+    STILL_FRAMES,
+    PersonStream,
+    ScheduleOptions,
+    stayed,
+)
 
 
 def _frame(blobs: list[tuple[int, int, int]], size: tuple[int, int] = (640, 480)) -> np.ndarray:
@@ -71,10 +78,34 @@ def _poses(regions: np.ndarray) -> Any:
 FOLLOWED = np.array([[320.0, 240.0, 200.0, 0.0]])
 
 
+def _settled(options: ScheduleOptions, frame: np.ndarray) -> PersonStream:
+    """A stream that has followed ``FOLLOWED`` standing still over ``frame`` for
+    ``STILL_FRAMES`` + 1 frames (long enough to know they stay put)."""
+    stream = PersonStream(options)
+    for _ in range(STILL_FRAMES + 1):
+        stream.next(frame)
+        stream.update(_poses(FOLLOWED))
+    return stream
+
+
+def test_people_stay_put_when_each_stands_where_one_stood_frames_before() -> None:
+    now = np.array([[100.0, 100.0, 80.0, 0.0], [500.0, 300.0, 100.0, 0.0]])
+    jitter = now + np.array([1.5, -1.0, 0.0, 0.0])  # 2 px: within 0.05 of an 80 px side
+    history = [jitter] * STILL_FRAMES
+    assert stayed(now, history)
+    assert not stayed(now, history[:-1])  # not followed for long enough to tell
+    walked = [now + np.array([8.0 * (k + 1), 0.0, 0.0, 0.0]) for k in range(STILL_FRAMES)]
+    assert not stayed(now, walked)  # 8 px a frame: 40 px over 5 frames
+    newcomer = np.concatenate([now, [[300.0, 50.0, 60.0, 0.0]]])
+    assert not stayed(newcomer, history)  # someone who was not there
+    assert not stayed(None, history)
+
+
 def test_a_still_stream_looks_once_per_quiet_frames() -> None:
-    """The same frame again and again, its one person followed: after the first frame, the
-    glance and the sweep run once per ``quiet_frames`` frames; without frames (or with
-    ``quiet_frames`` 0) on their schedule."""
+    """The same frame again and again, its one person followed: once the stream knows that
+    person stays put (``STILL_FRAMES`` frames), the glance and the sweep run once per
+    ``quiet_frames`` frames; without frames (or with ``quiet_frames`` 0) on their
+    schedule."""
     frame = _frame([(300, 200, 60)])
 
     def looks(stream: PersonStream, give_frame: bool) -> list[int]:
@@ -87,7 +118,8 @@ def test_a_still_stream_looks_once_per_quiet_frames() -> None:
         return out
 
     options = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30)
-    assert looks(PersonStream(options), True) == [30, 60]
+    settle = list(range(1, STILL_FRAMES + 1))  # on the schedule: the sweep's steps, a glance
+    assert looks(PersonStream(options), True) == [*settle, STILL_FRAMES + 30, STILL_FRAMES + 60]
     every = looks(PersonStream(options), False)
     assert [i for i in every if i % 3 == 0] == list(range(3, 90, 3))
     off = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=0)
@@ -98,9 +130,8 @@ def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
     """Something moves outside the followed person: that frame's plan looks there (beside the
     sweep's step), the glance runs on its frames; the place rests ``MOTION_REST`` frames
     before another look; motion inside the followed region is no reason to look."""
-    stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30))
-    stream.next(_frame([]))
-    stream.update(_poses(FOLLOWED))
+    stream = _settled(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30), _frame([]))
+    start = stream.frame
     plans = []
     for i in range(1, 25):
         x = 20 + 2 * i  # a small square walking in on the left, outside the followed region
@@ -112,15 +143,35 @@ def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
     assert all(p.sweep_frames > 0 for p in plans if p.moved)  # beside the sweep's step
     ((cx, cy, side),) = plans[0].moved
     assert 20 <= cx <= 90 and 30 <= cy <= 80 and side < 60
-    assert [i for i, p in enumerate(plans, start=1) if p.whole] == list(range(3, 25, 3))
+    glances = [start + i for i, p in enumerate(plans, start=0) if p.whole]
+    assert glances == [i for i in range(start, start + 24) if i % 3 == 0]
 
-    inside = PersonStream(ScheduleOptions(quiet_frames=30))
-    inside.next(_frame([]))
-    inside.update(_poses(FOLLOWED))
+    inside = _settled(ScheduleOptions(quiet_frames=30), _frame([]))
     for i in range(1, 20):  # the followed person moves inside their region
         _, plan = inside.next(_frame([(280 + 2 * (i % 4), 200, 60)]))
         assert not plan.moved and not plan.looks
         inside.update(_poses(FOLLOWED))
+
+
+def test_while_the_followed_people_walk_the_rule_changes_nothing() -> None:
+    """Followed people who walk explain their own motion and leave the rest of the frame
+    moving: the schedule runs as without frames, and no moving place gets a tile of its
+    own (on a walking crowd those tiles cost people: the identity benchmark's recall 0.780
+    → 0.755, precision 0.939 → 0.869)."""
+    options = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30)
+
+    def plans(give_frames: bool) -> list[Any]:
+        stream, out = PersonStream(options), []
+        for i in range(40):
+            walker = FOLLOWED + np.array([6.0 * i, 0.0, 0.0, 0.0])  # 6 px a frame
+            frame = _frame([(int(walker[0, 0]) - 30, 200, 60), (20 + 3 * i, 40, 30)])
+            out.append(stream.next(frame if give_frames else None)[1])
+            stream.update(_poses(walker))
+        return out
+
+    with_frames = plans(True)
+    assert with_frames == plans(False)
+    assert not any(p.moved for p in with_frames)
 
 
 def test_a_lost_person_is_looked_for_in_a_still_stream() -> None:
@@ -149,13 +200,20 @@ def test_the_worker_setting_reaches_each_session_stream(monkeypatch) -> None:
 
     def plans(stream: PersonStream) -> list[Any]:
         out = []
-        for _ in range(8):
+        for _ in range(STILL_FRAMES + 8):
             out.append(stream.next(frame)[1])
             stream.update(_poses(FOLLOWED))
         return out[1:]
 
-    assert not any(p.looks for p in plans(person_stream(defaults, SessionOptions()))[:6])
-    monkeypatch.delenv("XNECT_PROPOSAL_QUIET_FRAMES")  # the default: off
+    quiet = plans(person_stream(defaults, SessionOptions()))[STILL_FRAMES : STILL_FRAMES + 6]
+    assert not any(p.looks for p in quiet)
+    monkeypatch.delenv("XNECT_PROPOSAL_QUIET_FRAMES")  # the default: 30
+    assert (
+        ScheduleOptions.from_settings(Settings()).quiet_frames
+        == 30
+        == ScheduleOptions().quiet_frames
+    )
+    monkeypatch.setenv("XNECT_PROPOSAL_QUIET_FRAMES", "0")  # off
     stream = person_stream(ScheduleOptions.from_settings(Settings()), SessionOptions())
     on_schedule = plans(stream)  # the sweep's steps on every frame, the glance every 3rd
     assert all(p.sweep_frames > 0 for p in on_schedule) and on_schedule[2].whole

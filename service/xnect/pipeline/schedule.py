@@ -90,15 +90,16 @@ class ScheduleOptions:
       the tiles around where that person should be by now (their region moved on at the
       speed it had) run with every glance for ``search_frames`` frames (0: never), until
       someone new is found there: people passing behind others are found as they come out.
-    - when the frame is given to ``PersonStream.next``, the glance and the sweep steps run only
-      while something moves outside the followed people (``motion``: a thumbnail of the
-      frame against the previous one's), and at least once every ``quiet_frames`` frames
-      (0, the default: always, as without frames; see the pipeline notes for why it is
-      off: a still room gains frame rate, crowds that walk lose people). Where something
-      moves, the sweep's frames also run the tile that best holds the largest such place (a
-      place looked at rests ``MOTION_REST`` frames; the sweep's steps and back-off stay as
-      they are). While the camera moves (motion all over the frame) the rule waits. Nobody
-      walks in, or out from behind someone, without moving.
+    - when the frame is given to ``PersonStream.next`` and the followed people stay put
+      (``stayed``: each stands where one stood ``STILL_FRAMES`` frames before), the glance
+      and the sweep steps run only while something moves outside them (``motion``: a
+      thumbnail of the frame against the previous one's), and at least once every
+      ``quiet_frames`` frames (0: always, as without frames). Where something moves, the
+      sweep's frames also run the tile that best holds the largest such place (a place
+      looked at rests ``MOTION_REST`` frames; the sweep's steps and back-off stay as they
+      are). While the camera moves (motion all over the frame) or the followed people walk
+      (they explain their own motion, and the rest of the frame moves), the rule waits.
+      Nobody walks in, or out from behind someone, without moving.
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed.
@@ -109,7 +110,7 @@ class ScheduleOptions:
     every_frame: bool = False
     sweep_max_frames: int = 120
     search_frames: int = 15
-    quiet_frames: int = 0
+    quiet_frames: int = 30
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
@@ -177,12 +178,15 @@ class PersonStream:
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
-        quiet = (moved is not None and len(moved) == 0 and not search and len(self.searches) == 0
-                 and i - self._looked < o.quiet_frames)  # fmt: skip
+        # the rule acts while the followed people stand where they stood (people who walk
+        # explain their own motion and leave the rest of the frame moving)
+        still = moved is not None and stayed(self.regions, self.history)
+        quiet = (still and moved is not None and len(moved) == 0 and not search
+                 and len(self.searches) == 0 and i - self._looked < o.quiet_frames)  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
         # where something moves, the sweep's frames also look there (its step left as it is)
-        place = self._place_to_look(moved, i) if sweep else ()
+        place = self._place_to_look(moved, i) if sweep and still else ()
         if whole or sweep:
             self._looked = i
         plan = ProposalPlan(
@@ -227,8 +231,8 @@ class PersonStream:
         self.lost_at = tuple((float(r[0]), float(r[1]), float(r[2])) for r in gone)
         if self.follow and self.options.search_frames:
             self._update_searches(prior, poses.regions)
-            if prior is not None:
-                self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
+        if self.follow and prior is not None:
+            self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
 
     def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
@@ -290,6 +294,20 @@ MOTION_REST = 8  # frames a moving place that was looked at waits before another
 MOTION_REST_SIDE = 192.0  # px: a place within half of this of a resting one's centre rests too
 SEARCH_HISTORY = 6  # frames a person must have been followed to be searched for
 SEARCH_SKIP = 2  # latest frames left out of its velocity (a person being hidden drifts)
+# The motion rule holds back the looks only while the followed people stay put: a region's
+# centre within STILL_SHIFT × its side of one STILL_FRAMES frames before. Over 5 frames the
+# still crowd scenes' regions move at most 0.03 of their side, the identity benchmark's
+# walkers 0.09-0.15.
+STILL_FRAMES, STILL_SHIFT = 5, 0.05
+
+
+def stayed(regions: np.ndarray | None, history: Sequence[np.ndarray]) -> bool:
+    """Whether each of regions (Q, 4) (the next frame's) has a region of ``STILL_FRAMES``
+    frames before (history: the regions of the frames before, latest first) within
+    ``STILL_SHIFT`` × its side: the followed people stand where they stood."""
+    if regions is None or len(history) < STILL_FRAMES:
+        return False
+    return bool(someone_near(np.asarray(regions), history[STILL_FRAMES - 1], STILL_SHIFT).all())
 
 
 def walked(
