@@ -181,8 +181,9 @@ class PersonStream:
         # the rule acts while the followed people stand where they stood (people who walk
         # explain their own motion and leave the rest of the frame moving)
         still = moved is not None and stayed(self.regions, self.history)
-        quiet = (still and moved is not None and len(moved) == 0 and not search
-                 and len(self.searches) == 0 and i - self._looked < o.quiet_frames)  # fmt: skip
+        unmoved = moved is not None and len(moved) == 0
+        quiet = (still and unmoved and not search and len(self.searches) == 0
+                 and i - self._looked < o.quiet_frames)  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
         # where something moves, the sweep's frames also look there (its step left as it is)
@@ -232,7 +233,7 @@ class PersonStream:
         if self.follow and self.options.search_frames:
             self._update_searches(prior, poses.regions)
         if self.follow and prior is not None:
-            self.history = [np.asarray(prior), *self.history][:SEARCH_HISTORY]
+            self.history = [np.asarray(prior), *self.history][:HISTORY]
 
     def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
@@ -299,6 +300,7 @@ SEARCH_SKIP = 2  # latest frames left out of its velocity (a person being hidden
 # still crowd scenes' regions move at most 0.03 of their side, the identity benchmark's
 # walkers 0.09-0.15.
 STILL_FRAMES, STILL_SHIFT = 5, 0.05
+HISTORY = max(SEARCH_HISTORY, STILL_FRAMES)  # frames of regions a stream keeps
 
 
 def stayed(regions: np.ndarray | None, history: Sequence[np.ndarray]) -> bool:
