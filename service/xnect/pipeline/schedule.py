@@ -174,16 +174,15 @@ class PersonStream:
         every glance and sweep step runs on its schedule."""
         o, i = self.options, self.frame
         self.frame += 1
-        moved = self._moved(frame)
+        # the rule acts while the followed people stand where they stood (people who walk
+        # explain their own motion and leave the rest of the frame moving)
+        moved = self._moved(frame, stayed(self.regions, self.history))
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
-        # the rule acts while the followed people stand where they stood (people who walk
-        # explain their own motion and leave the rest of the frame moving)
-        still = moved is not None and stayed(self.regions, self.history)
-        unmoved = moved is not None and len(moved) == 0
-        quiet = (still and unmoved and not search and len(self.searches) == 0
-                 and i - self._looked < o.quiet_frames)  # fmt: skip
+        still = moved is not None
+        quiet = (moved is not None and len(moved) == 0 and not search
+                 and len(self.searches) == 0 and i - self._looked < o.quiet_frames)  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
         # where something moves, the sweep's frames also look there (its step left as it is)
@@ -235,14 +234,19 @@ class PersonStream:
         if self.follow and prior is not None:
             self.history = [np.asarray(prior), *self.history][:HISTORY]
 
-    def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
+    def _moved(self, frame: np.ndarray | None, still: bool) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
-        first), the frame's thumbnail kept for the next; None without a frame or the rule,
-        or where the camera moved (``motion.camera_moved``: the frame says nothing then)."""
-        if frame is None or not self.follow or self.options.quiet_frames == 0:
+        first), the frame's thumbnail kept for the next; None where the rule does not act:
+        without a frame or the rule, for per-frame use, while the followed people do not
+        stay put (``still`` False: the thumbnail is kept, nothing else computed), or where the
+        camera moved (``motion.camera_moved``: the frame says nothing then)."""
+        o = self.options
+        if frame is None or not self.follow or o.every_frame or o.quiet_frames == 0:
             return None
         thumb = motion.thumbnail(frame)
         previous, self._thumb = self._thumb, thumb
+        if not still:
+            return None
         if previous is None:
             return np.zeros((0, 3))
         size = (frame.shape[1], frame.shape[0])
