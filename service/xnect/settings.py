@@ -131,9 +131,14 @@ class Settings(BaseSettings):
     proposal_quiet_frames: int = Field(
         30, ge=0,
         description="while the people a tracked stream follows stay put and nothing moves "
-        "outside them, its glance and sweep run once per this many frames, and where "
-        "something moves a tile looks there (0: on their schedule, motion unused)",
+        "outside them, its glance and sweep run once per this many frames (0: on their "
+        "schedule)",
     )  # fmt: skip
+    proposal_motion: bool = Field(
+        True,
+        description="a tracked stream's sweep looks first where the frame moves outside the "
+        "people it follows (false: the frames are not used to plan the proposals)",
+    )
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
     )

@@ -85,6 +85,24 @@ def test_two_people_crossing_keep_their_ids(pool, estimator) -> None:
     assert found - out <= 6, f"found {found - out} frames after it came out"
 
 
+def test_a_small_walker_first_seen_at_the_frames_edge_is_followed_by_stage3(
+    pool, estimator
+) -> None:
+    # A person 90 px tall walks in from the left and is found while still partly outside the
+    # frame. Stage III fits its first frames afresh (TrackerOptions.fresh_frames): warm
+    # -started from the pose fitted to the part in sight, its skeleton stayed 20-40 px off
+    # the landmarks for the rest of the clip (2 of 53 frames matched, against 51).
+    pic, keypoints = identity.scaled(*pool[0], 90)
+    walker = identity.Walker(pic, keypoints, 0.7 * SIZE[1], -float(pic.shape[1]), 0, 3.5)
+    bg, frames = identity.background(SIZE), 60
+    poses, _ = identity.stage12(estimator, [walker], bg, frames, FPS)
+    first = next(t for t, p in enumerate(poses) if len(p))
+    truth = identity.render([walker], bg, first, FPS)[1]
+    assert _in_sight(truth, 0) < (walker.keypoints[:, 2] > 0).sum()  # found partly outside
+    scores, ids = identity.stage3(poses, [walker], bg, FPS)
+    assert ids == 1 and scores.recall >= 0.9 and scores.precision >= 0.95
+
+
 def _in_sight(truth: Any, walker: int) -> int:
     ids = truth.ids.tolist()
     return int((truth.keypoints[ids.index(walker), :, 2] > 0).sum()) if walker in ids else 0

@@ -1,6 +1,6 @@
-"""Motion outside the followed people (``pipeline.motion``) and the schedule's rule on it: a
-still stream looks for newcomers only now and then, a moving place outside everyone
-followed gets a native-scale tile at once."""
+"""Motion outside the followed people (``pipeline.motion``) and the schedule's rules on it: a
+moving place outside everyone followed takes the sweep's next step (a native-scale tile
+there), and a still stream looks for newcomers only now and then."""
 
 from __future__ import annotations
 
@@ -124,12 +124,15 @@ def test_a_still_stream_looks_once_per_quiet_frames() -> None:
     assert [i for i in every if i % 3 == 0] == list(range(3, 90, 3))
     off = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=0)
     assert looks(PersonStream(off), True) == every
+    unused = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30, motion=False)
+    assert looks(PersonStream(unused), True) == every
 
 
-def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
-    """Something moves outside the followed person: that frame's plan looks there (beside the
-    sweep's step), the glance runs on its frames; the place rests ``MOTION_REST`` frames
-    before another look; motion inside the followed region is no reason to look."""
+def test_a_moving_place_outside_the_followed_takes_the_sweeps_step_then_rests() -> None:
+    """Something moves outside the followed person: that frame's sweep step looks there
+    instead of at its own next tile, and the sweep goes on from that tile at its next step;
+    the glance runs on its frames; the place rests ``MOTION_REST`` frames before another
+    look; motion inside the followed region is no reason to look."""
     stream = _settled(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30), _frame([]))
     start = stream.frame
     plans = []
@@ -140,7 +143,11 @@ def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
         stream.update(_poses(FOLLOWED))
     looked = [i for i, p in enumerate(plans, start=1) if p.moved]
     assert looked[:2] == [1, 1 + MOTION_REST] and np.all(np.diff(looked) >= MOTION_REST)
-    assert all(p.sweep_frames > 0 for p in plans if p.moved)  # beside the sweep's step
+    assert all(p.sweep_frames == 0 and p.looks for p in plans if p.moved)  # instead of a tile
+    tiles = [p.sweep for p in plans if p.sweep_frames > 0]
+    assert plans[1].sweep == plans[0].sweep and tiles == list(
+        range(tiles[0], tiles[0] + len(tiles))
+    )
     ((cx, cy, side),) = plans[0].moved
     assert 20 <= cx <= 90 and 30 <= cy <= 80 and side < 60
     glances = [start + i for i, p in enumerate(plans, start=0) if p.whole]
@@ -153,25 +160,32 @@ def test_a_moving_place_outside_the_followed_gets_a_tile_then_rests() -> None:
         inside.update(_poses(FOLLOWED))
 
 
-def test_while_the_followed_people_walk_the_rule_changes_nothing() -> None:
-    """Followed people who walk explain their own motion and leave the rest of the frame
-    moving: the schedule runs as without frames, and no moving place gets a tile of its
-    own (on a walking crowd those tiles cost people: the identity benchmark's recall 0.780
-    → 0.755, precision 0.939 → 0.869)."""
+def test_while_the_followed_people_walk_the_looks_stay_on_schedule() -> None:
+    """Followed people who walk are no still stream: the glance and the sweep's steps run on
+    their schedule, as without frames. Their own motion is no reason to look; a newcomer
+    walking in beside them takes sweep steps (which keep the sweep from backing off)."""
     options = ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30)
 
-    def plans(give_frames: bool) -> list[Any]:
+    def plans(give_frames: bool, newcomer: bool) -> list[Any]:
         stream, out = PersonStream(options), []
         for i in range(40):
             walker = FOLLOWED + np.array([6.0 * i, 0.0, 0.0, 0.0])  # 6 px a frame
-            frame = _frame([(int(walker[0, 0]) - 30, 200, 60), (20 + 3 * i, 40, 30)])
-            out.append(stream.next(frame if give_frames else None)[1])
+            squares = [(int(walker[0, 0]) - 30, 200, 60)] + [(20 + 3 * i, 40, 30)] * newcomer
+            out.append(stream.next(_frame(squares) if give_frames else None)[1])
             stream.update(_poses(walker))
         return out
 
-    with_frames = plans(True)
-    assert with_frames == plans(False)
-    assert not any(p.moved for p in with_frames)
+    without = plans(False, True)
+    assert plans(True, False) == without  # nothing moves outside the walker
+    with_newcomer = plans(True, True)
+    assert [p.whole for p in with_newcomer] == [p.whole for p in without]
+    steps = [p.sweep for p in with_newcomer if p.sweep_frames > 0]  # the sweep waits for them
+    assert steps == list(range(steps[0], steps[0] + len(steps)))
+    assert sum(p.sweep_frames > 0 or bool(p.moved) for p in with_newcomer) >= sum(
+        p.sweep_frames > 0 for p in without
+    )
+    looked = [p.moved[0] for p in with_newcomer if p.moved]
+    assert len(looked) >= 3 and all(cx < 150 and cy < 90 for cx, cy, _ in looked)
 
 
 def test_a_lost_person_is_looked_for_in_a_still_stream() -> None:
@@ -217,6 +231,11 @@ def test_the_worker_setting_reaches_each_session_stream(monkeypatch) -> None:
     stream = person_stream(ScheduleOptions.from_settings(Settings()), SessionOptions())
     on_schedule = plans(stream)  # the sweep's steps on every frame, the glance every 3rd
     assert all(p.sweep_frames > 0 for p in on_schedule) and on_schedule[2].whole
+    assert ScheduleOptions().motion and ScheduleOptions.from_settings(Settings()).motion
+    monkeypatch.setenv("XNECT_PROPOSAL_MOTION", "false")
+    assert not person_stream(
+        ScheduleOptions.from_settings(Settings()), SessionOptions()
+    ).options.motion
 
 
 def test_motion_all_over_the_frame_is_the_camera_moving() -> None:

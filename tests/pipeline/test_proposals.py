@@ -201,7 +201,7 @@ def test_a_person_who_walks_in_is_found_within_3_frames(
     3 frames, although the whole-frame proposal runs only every 3rd frame; with the motion
     rule (the stream sees the frames) as without it."""
     stay, walker = _h36m_people(shared_data, 300)
-    stream = PersonStream(ScheduleOptions(quiet_frames=30 if motion else 0))
+    stream = PersonStream(ScheduleOptions(motion=motion))
     entered = found = None
     for i in range(60):
         frame = np.full((480, 640, 3), 90, np.uint8)

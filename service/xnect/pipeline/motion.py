@@ -17,9 +17,12 @@ MOTION_LEVEL = 12  # grey levels (of 255) a thumbnail pixel must change by to co
 REGION_MARGIN = 0.15  # a followed region, grown by this share of its side, explains motion
 MIN_PIXELS = 3  # thumbnail pixels a moving blob needs to be a place worth a look
 # The camera moved when motion is everywhere: in this share of a 4 × 4 grid's cells (2 moving
-# pixels or more), or in this many blobs. A panned and zoomed person: 19 % of the cells at
-# the 10th percentile, 4–18 blobs; vtest.avi's still camera: 12.5 % at the 90th, 0–1 blobs.
-CAMERA_CELLS, CAMERA_SHARE, CAMERA_BLOBS = 4, 0.4, 4
+# pixels or more), or in this many blobs, one of them at least this many thumbnail pixels. A
+# panned and zoomed person: 19 % of the cells at the 10th percentile, 4–18 blobs, the
+# largest 40 px or more in 90 % of its frames (85 % of them pass); vtest.avi's still camera:
+# 12.5 % at the 90th, 0–1 blobs. 16 walkers, most not found yet: 4–8 blobs in 14 % of the
+# frames, but small ones, the edges of people walking (the largest 43 px at the 95th).
+CAMERA_CELLS, CAMERA_SHARE, CAMERA_BLOBS, CAMERA_BLOB_PIXELS = 4, 0.4, 4, 60
 
 
 def thumbnail(frame_bgr: np.ndarray) -> np.ndarray:
@@ -84,9 +87,13 @@ def moving_places(motion: np.ndarray, frame_size: tuple[int, int]) -> np.ndarray
 def camera_moved(motion: np.ndarray, places: np.ndarray) -> bool:
     """Whether a motion mask (h, w) bool and its places (K, 3) look like a camera that moves
     (motion all over the frame) rather than people who do (``CAMERA_SHARE``,
-    ``CAMERA_BLOBS``)."""
+    ``CAMERA_BLOBS`` with one of ``CAMERA_BLOB_PIXELS``)."""
     if len(places) >= CAMERA_BLOBS:
-        return True
+        count, _, stats, _ = cv2.connectedComponentsWithStats(
+            motion.astype(np.uint8), connectivity=8
+        )
+        if count > 1 and stats[1:count, cv2.CC_STAT_AREA].max() >= CAMERA_BLOB_PIXELS:
+            return True
     h, w = motion.shape
     ys = np.linspace(0, h, CAMERA_CELLS + 1).astype(np.int64)
     xs = np.linspace(0, w, CAMERA_CELLS + 1).astype(np.int64)

@@ -90,19 +90,21 @@ class ScheduleOptions:
       the tiles around where that person should be by now (their region moved on at the
       speed it had) run with every glance for ``search_frames`` frames (0: never), until
       someone new is found there: people passing behind others are found as they come out.
-    - when the frame is given to ``PersonStream.next`` and the followed people stay put
-      (``stayed``: each stands where one stood ``STILL_FRAMES`` frames before), the glance
-      and the sweep steps run only while something moves outside them (``motion``: a
-      thumbnail of the frame against the previous one's), and at least once every
-      ``quiet_frames`` frames (0: always, as without frames). Where something moves, the
-      sweep's frames also run the tile that best holds the largest such place (a place
-      looked at rests ``MOTION_REST`` frames; the sweep's steps and back-off stay as they
-      are). While the camera moves (motion all over the frame) or the followed people walk
-      (they explain their own motion, and the rest of the frame moves), the rule waits.
-      Nobody walks in, or out from behind someone, without moving.
+    - when the frame is given to ``PersonStream.next`` (and ``motion``), the stream looks
+      where it moves outside the followed people (``motion``: a thumbnail of the frame
+      against the previous one's): a sweep step runs the tile that best holds the largest
+      such place instead of its own next tile (the sweep waits: that tile runs at the next
+      step, and the step does not count for the back-off, as motion is a sign someone may
+      be there; a place looked at rests ``MOTION_REST`` frames). Nobody walks in, or out
+      from behind someone, without moving. While the followed people also stay put
+      (``stayed``: each stands where one stood ``STILL_FRAMES`` frames before) and nothing
+      moves, the glance and the sweep steps run only once every ``quiet_frames`` frames (0:
+      always). While the camera moves (motion all over the frame), the frame says nothing
+      and the schedule runs as without it.
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
-    without Stage III); the previous frame's regions are still followed.
+    without Stage III); the previous frame's regions are still followed. motion: use the
+    frames given (False: as without them).
     """
 
     whole_every: int = 3
@@ -111,15 +113,17 @@ class ScheduleOptions:
     sweep_max_frames: int = 120
     search_frames: int = 15
     quiet_frames: int = 30
+    motion: bool = True
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
         """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``,
-        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``, ``_QUIET_FRAMES``)."""
+        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``, ``_QUIET_FRAMES``, ``_MOTION``)."""
         return cls(settings.proposal_whole_every, settings.proposal_sweep_frames,
                    sweep_max_frames=settings.proposal_sweep_max_frames,
                    search_frames=settings.proposal_search_frames,
-                   quiet_frames=settings.proposal_quiet_frames)  # fmt: skip
+                   quiet_frames=settings.proposal_quiet_frames,
+                   motion=settings.proposal_motion)  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
@@ -174,27 +178,25 @@ class PersonStream:
         every glance and sweep step runs on its schedule."""
         o, i = self.options, self.frame
         self.frame += 1
-        # the rule acts while the followed people stand where they stood (people who walk
-        # explain their own motion and leave the rest of the frame moving)
-        moved = self._moved(frame, stayed(self.regions, self.history))
+        moved = self._moved(frame)
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
-        still = moved is not None
         quiet = (moved is not None and len(moved) == 0 and not search
-                 and len(self.searches) == 0 and i - self._looked < o.quiet_frames)  # fmt: skip
+                 and len(self.searches) == 0 and i - self._looked < o.quiet_frames
+                 and stayed(self.regions, self.history))  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
-        # where something moves, the sweep's frames also look there (its step left as it is)
-        place = self._place_to_look(moved, i) if sweep and still else ()
+        # where something moves, the sweep's step looks there instead of at its own tile
+        place = self._place_to_look(moved, i) if sweep else ()
         if whole or sweep:
             self._looked = i
         plan = ProposalPlan(
             whole=whole, glance=whole and not search, sweep=self._sweep_step,
-            sweep_frames=o.sweep_frames if sweep else 0,
+            sweep_frames=o.sweep_frames if sweep and not place else 0,
             focus=self.lost_at + (self._search_places() if whole else ()), moved=place,
         )  # fmt: skip
-        if sweep:
+        if sweep and not place:
             self._sweep_step += 1
             if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
                 if not self._found_in_sweep and self.sweep_period * 2 <= o.sweep_max_frames:
@@ -234,19 +236,16 @@ class PersonStream:
         if self.follow and prior is not None:
             self.history = [np.asarray(prior), *self.history][:HISTORY]
 
-    def _moved(self, frame: np.ndarray | None, still: bool) -> np.ndarray | None:
+    def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
-        first), the frame's thumbnail kept for the next; None where the rule does not act:
-        without a frame or the rule, for per-frame use, while the followed people do not
-        stay put (``still`` False: the thumbnail is kept, nothing else computed), or where the
-        camera moved (``motion.camera_moved``: the frame says nothing then)."""
+        first), the frame's thumbnail kept for the next; None where the frame is not used:
+        without a frame or ``motion``, for per-frame use, or where the camera moved
+        (``motion.camera_moved``: the frame says nothing then)."""
         o = self.options
-        if frame is None or not self.follow or o.every_frame or o.quiet_frames == 0:
+        if frame is None or not self.follow or o.every_frame or not o.motion:
             return None
         thumb = motion.thumbnail(frame)
         previous, self._thumb = self._thumb, thumb
-        if not still:
-            return None
         if previous is None:
             return np.zeros((0, 3))
         size = (frame.shape[1], frame.shape[0])

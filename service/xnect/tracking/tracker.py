@@ -93,7 +93,13 @@ class TrackerOptions:
     the appearance at arrival and after each refresh; appearance_max_covered: a frame whose
     torso box lies more than this share inside someone else's body is not averaged in (its
     colours are partly the other person's). bone_frames: frames over which bone
-    lengths are averaged. fit_iterations: LM iterations per frame. recovery_rms /
+    lengths are averaged. fresh_frames: a track's first this many frames fit its pose afresh
+    (the two-step initialisation on that frame's input) instead of warm-starting from the
+    frame before (0: only the first): a person first seen partly outside the frame, or
+    partly hidden, starts from a pose fitted to what was in sight, and with bones and size
+    still being learnt a warm start stays near it (the labelled walkers entering at the
+    frame's edge: Stage III's 2D joints 20–40 px off the model's for a hundred frames).
+    fit_iterations: LM iterations per frame. recovery_rms /
     recovery_frames: a track whose fitted skeleton stays farther than recovery_rms metres
     (RMS over joints) from the 3D prediction for recovery_frames frames is re-initialised
     under a new id. (The paper thresholds the E3D/Elim gradients; at the optimum they balance
@@ -134,6 +140,7 @@ class TrackerOptions:
     appearance_frames: int = 10
     appearance_max_covered: float = 0.3
     bone_frames: int = 10
+    fresh_frames: int = 10
     fit_iterations: int = 3
     recovery_rms: float = 0.35
     recovery_frames: int = 30
@@ -173,6 +180,10 @@ class TrackerOptions:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrackerOptions.{name}: expected an integer >= 1, got {v!r}")
+        if not (isinstance(self.fresh_frames, int) and self.fresh_frames >= 0):
+            raise ValueError(
+                f"TrackerOptions.fresh_frames: expected an integer >= 0, got {self.fresh_frames!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -578,10 +589,12 @@ class Tracker:
 
     def _fit(self, seen: np.ndarray) -> None:
         """One batched skeleton fit of the seen tracks that have a pose; the two-step
-        initialisation of those that have none; tracks whose fit stays far from the 3D
-        prediction (``recovery_rms`` for ``recovery_frames``) start again under a new id."""
+        initialisation of those that have none or are young (``fresh_frames``); tracks whose
+        fit stays far from the 3D prediction (``recovery_rms`` for ``recovery_frames``) start
+        again under a new id."""
         opt, tk = self.options, self._tracks
-        new, old = seen[~tk.has_theta[seen]], seen[tk.has_theta[seen]]
+        fresh = ~tk.has_theta[seen] | (tk.frames[seen] <= opt.fresh_frames)
+        new, old = seen[fresh], seen[~fresh]
         if len(new):
             res = initialise(self._problem(new), self.camera, opt.weights)
             tk.theta[new], tk.has_theta[new] = clip_to_limits(res.theta), True
@@ -721,7 +734,9 @@ def warm_up(frames: int = 3) -> None:
     """Track two made-up people for a few frames, so that the compiled kernels are loaded
     (numba's on-disk cache, for the array layouts real frames give: about 0.55 s on a process's
     first tracker update) before a real stream's first frame. The people: the rest skeleton
-    4 m in front of a 640 × 480 camera, 1 m apart, moving a pixel a frame."""
+    4 m in front of a 640 × 480 camera, 1 m apart, moving a pixel a frame, for ``frames``
+    frames after their young ones (``TrackerOptions.fresh_frames``: the warm-started fit
+    runs only after those)."""
     width, height = 640, 480
     camera = Camera.from_fov(width, height)
     theta = np.zeros((2, NUM_DOFS))
@@ -731,7 +746,7 @@ def warm_up(frames: int = 3) -> None:
     box = np.concatenate([j2d.min(axis=1) - 10, j2d.max(axis=1) + 10], axis=1)
     image = np.full((height, width, 3), 128, np.uint8)
     tracker = Tracker(camera)
-    for i in range(frames):
+    for i in range(tracker.options.fresh_frames + frames):
         poses = FramePoses(
             joints_2d=(j2d + i).astype(np.float32),
             confidence=np.ones((2, NUM_JOINTS), np.float32),
