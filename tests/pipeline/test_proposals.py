@@ -258,6 +258,38 @@ def test_a_small_person_who_walks_in_late_is_found_where_it_moves(
     assert found - entered <= MOTION_REST
 
 
+def test_a_small_person_who_walks_in_beside_a_walking_one_is_found_where_it_moves(
+    estimator: Any, shared_data: Path
+) -> None:
+    """The same, with the followed person walking (no still stream: the glance and the
+    sweep run on their schedule): the newcomer's motion takes the sweep's next step, and it
+    is found within ``MOTION_REST`` frames of being wholly inside."""
+    from xnect.pipeline.schedule import MOTION_REST
+
+    stay = _h36m_people(shared_data, 300)[0]
+    walker = _h36m_people(shared_data, 110)[1]
+    stream = PersonStream(ScheduleOptions())
+    entered = found = None
+    for i in range(200):
+        frame = np.full((480, 640, 3), 90, np.uint8)
+        _paste(frame, stay, 300 + round(60 * np.sin(i / 15)), 100)  # walks to and fro
+        x = -walker.shape[1] + 4 * max(i - 90, 0)
+        _paste(frame, walker, x, 300)
+        prior, plan = stream.next(frame)
+        (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
+        stream.update(poses)
+        if entered is None and x >= 0:
+            entered = i
+        near = np.abs(poses.joints_2d[:, 0, 0] - (x + walker.shape[1] / 2)) < 40
+        if entered is not None and bool(near.any()):
+            found = i
+            break
+    assert entered is not None, "the walker never got inside the frame"
+    assert found is not None, "the walker was never found"
+    print(f"inside the frame at frame {entered}, found at frame {found}")
+    assert found - entered <= MOTION_REST
+
+
 def test_a_lost_person_is_looked_for_where_it_was() -> None:
     """The followed region that no kept person continues becomes the next plan's focus, and
     the tiles overlapping it run besides the sweep's one."""
