@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -223,56 +224,18 @@ def test_a_person_who_walks_in_is_found_within_3_frames(
     assert found - entered < 3
 
 
-def test_a_small_person_who_walks_in_late_is_found_where_it_moves(
-    estimator: Any, shared_data: Path
-) -> None:
-    """With the motion rule (``quiet_frames`` 30): a still 640×480 stream has followed one
-    person for 90 frames (the sweep has backed off); then a person 110 px tall, too small
-    for the glance, walks in from the left at 4 px a frame. The motion outside the followed
-    person gets a native-scale tile: it is found within ``MOTION_REST`` frames of being
-    wholly inside."""
-    from xnect.pipeline.schedule import MOTION_REST
-
-    stay, walker = _h36m_people(shared_data, 300)
-    walker = _h36m_people(shared_data, 110)[1]
-    stream = PersonStream(ScheduleOptions(quiet_frames=30))
-    entered = found = None
-    for i in range(200):
-        frame = np.full((480, 640, 3), 90, np.uint8)
-        _paste(frame, stay, 400, 100)
-        x = -walker.shape[1] + 4 * max(i - 90, 0)
-        _paste(frame, walker, x, 300)
-        prior, plan = stream.next(frame)
-        (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
-        stream.update(poses)
-        if entered is None and x >= 0:
-            entered = i
-        centre = x + walker.shape[1] / 2
-        near = np.abs(poses.joints_2d[:, 0, 0] - centre) < 40
-        if entered is not None and bool(near.any()):
-            found = i
-            break
-    assert entered is not None, "the walker never got inside the frame"
-    assert found is not None, "the walker was never found"
-    print(f"inside the frame at frame {entered}, found at frame {found}")
-    assert found - entered <= MOTION_REST
-
-
-def test_a_small_person_who_walks_in_beside_a_walking_one_is_found_where_it_moves(
-    estimator: Any, shared_data: Path
-) -> None:
-    """The same, with the followed person walking (no still stream: the glance and the
-    sweep run on their schedule): the newcomer's motion takes the sweep's next step, and it
-    is found within ``MOTION_REST`` frames of being wholly inside."""
-    from xnect.pipeline.schedule import MOTION_REST
-
+def _late_walker(
+    estimator: Any, shared_data: Path, stream: PersonStream, stay_x: Callable[[int], int]
+) -> tuple[int, int]:
+    """A 640×480 stream follows one person (300 px tall, at ``stay_x(frame)``) for 90
+    frames; then a person 110 px tall, too small for the glance, walks in from the left at
+    4 px a frame. (frame it is wholly inside, frame it is found)."""
     stay = _h36m_people(shared_data, 300)[0]
     walker = _h36m_people(shared_data, 110)[1]
-    stream = PersonStream(ScheduleOptions())
     entered = found = None
     for i in range(200):
         frame = np.full((480, 640, 3), 90, np.uint8)
-        _paste(frame, stay, 300 + round(60 * np.sin(i / 15)), 100)  # walks to and fro
+        _paste(frame, stay, stay_x(i), 100)
         x = -walker.shape[1] + 4 * max(i - 90, 0)
         _paste(frame, walker, x, 300)
         prior, plan = stream.next(frame)
@@ -287,6 +250,37 @@ def test_a_small_person_who_walks_in_beside_a_walking_one_is_found_where_it_move
     assert entered is not None, "the walker never got inside the frame"
     assert found is not None, "the walker was never found"
     print(f"inside the frame at frame {entered}, found at frame {found}")
+    return entered, found
+
+
+def test_a_small_person_who_walks_in_late_is_found_where_it_moves(
+    estimator: Any, shared_data: Path
+) -> None:
+    """With the motion rule (``quiet_frames`` 30): a still stream has followed one person
+    for 90 frames (the sweep has backed off) when a small person walks in. The motion
+    outside the followed person gets a native-scale tile: it is found within
+    ``MOTION_REST`` frames of being wholly inside."""
+    from xnect.pipeline.schedule import MOTION_REST
+
+    stream = PersonStream(ScheduleOptions(quiet_frames=30))
+    entered, found = _late_walker(estimator, shared_data, stream, lambda i: 400)
+    assert found - entered <= MOTION_REST
+
+
+def test_a_small_person_who_walks_in_beside_a_walking_one_is_found_where_it_moves(
+    estimator: Any, shared_data: Path
+) -> None:
+    """The same, with the followed person walking (no still stream: the glance and the
+    sweep run on their schedule): the newcomer's motion takes the sweep's next step, and it
+    is found within ``MOTION_REST`` frames of being wholly inside."""
+    from xnect.pipeline.schedule import MOTION_REST
+
+    def to_and_fro(i: int) -> int:
+        return 300 + round(60 * np.sin(i / 15))
+
+    entered, found = _late_walker(
+        estimator, shared_data, PersonStream(ScheduleOptions()), to_and_fro
+    )
     assert found - entered <= MOTION_REST
 
 
