@@ -12,6 +12,8 @@ from xnect.pipeline.proposals import ProposalOptions, best_tiles, tile_grid
 from xnect.pipeline.schedule import (
     FULL,
     MOTION_REST,
+    REST_STEPS,
+    STARVED_STEPS,
     STILL_FRAMES,
     PersonStream,
     ScheduleOptions,
@@ -158,6 +160,50 @@ def test_a_moving_place_outside_the_followed_takes_the_sweeps_step_then_rests() 
         _, plan = inside.next(_frame([(280 + 2 * (i % 4), 200, 60)]))
         assert not plan.moved and not plan.looks
         inside.update(_poses(FOLLOWED))
+
+
+def _flickering(squares: list[tuple[int, int, int]], frames: int = 600) -> tuple[Any, list[Any]]:
+    """A stream beside ``FOLLOWED`` standing still while the squares flicker (on every
+    other frame) for ``frames`` frames; the stream and the plans of its sweep steps."""
+    stream = _settled(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30), _frame([]))
+    steps = []
+    for i in range(frames):
+        _, plan = stream.next(_frame(squares if i % 2 else []))
+        if plan.sweep_frames > 0 or plan.moved:
+            steps.append(plan)
+        stream.update(_poses(FOLLOWED))
+    return stream, steps
+
+
+def _longest_without_the_sweep(steps: list[Any]) -> int:
+    run, longest = 0, 0
+    for p in steps:
+        run = 0 if p.sweep_frames > 0 else run + 1
+        longest = max(longest, run)
+    return longest
+
+
+def test_something_that_keeps_moving_where_nobody_is_does_not_stop_the_sweep() -> None:
+    """A flickering corner (a screen) beside a followed person who stands still, for 600
+    frames: nobody new appears, so the sweep backs off, and the corner wants every step.
+    Once the steps are further apart than ``MOTION_REST``, a place rests ``REST_STEPS``
+    steps, so the sweep's own tiles take the others (in order). Two screens could take
+    turns: places take at most ``STARVED_STEPS`` steps in a row, and the next one runs the
+    sweep's own tile beside them."""
+    stream, steps = _flickering([(20, 20, 40)])
+    late = steps[len(steps) // 2 :]
+    assert sum(p.sweep_frames > 0 for p in late) >= len(late) // 2
+    assert stream.backoff * 2 > MOTION_REST  # backed off: steps further apart than a rest
+    assert sum(bool(p.moved) for p in late) >= len(late) // REST_STEPS - 1  # still looked at
+    tiles = [p.sweep for p in steps if p.sweep_frames > 0]
+    assert tiles == list(range(tiles[0], tiles[0] + len(tiles)))
+
+    stream, steps = _flickering([(20, 20, 40), (20, 400, 40)])  # far apart: two places
+    assert _longest_without_the_sweep(steps) == STARVED_STEPS
+    assert stream.backoff * 2 > MOTION_REST
+    assert any(p.sweep_frames > 0 and p.moved for p in steps)  # both in one step
+    late = steps[len(steps) // 2 :]
+    assert sum(p.sweep_frames > 0 for p in late) >= len(late) // (STARVED_STEPS + 1)
 
 
 def test_while_the_followed_people_walk_the_looks_stay_on_schedule() -> None:

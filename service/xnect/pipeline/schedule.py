@@ -95,7 +95,10 @@ class ScheduleOptions:
       against the previous one's): a sweep step runs the tile that best holds the largest
       such place instead of its own next tile (the sweep waits: that tile runs at the next
       step, and the step does not count for the back-off, as motion is a sign someone may
-      be there; a place looked at rests ``MOTION_REST`` frames). Nobody walks in, or out
+      be there; a place looked at rests ``MOTION_REST`` frames, or ``REST_STEPS`` sweep
+      steps where those are longer). Places take at most ``STARVED_STEPS`` steps in a row;
+      the next step runs the sweep's own tile beside the place's, so something that keeps
+      moving where nobody is (a screen) cannot stop the sweep. Nobody walks in, or out
       from behind someone, without moving. While the followed people also stay put
       (``stayed``: each stands where one stood ``STILL_FRAMES`` frames before) and nothing
       moves, the glance and the sweep steps run only once every ``quiet_frames`` frames (0:
@@ -171,6 +174,7 @@ class PersonStream:
         self._looked = 0  # the last frame whose plan ran a glance or a sweep step
         # moving places that showed nobody: (cx, cy, side) px, and the frame they rest until
         self._resting = np.zeros((0, 4))
+        self._places_in_row = 0  # sweep steps in a row that a moving place took
 
     def next(self, frame: np.ndarray | None = None) -> tuple[np.ndarray | None, ProposalPlan]:
         """This frame's prior regions ((Q, 4) or None) and proposal plan. frame: the frame
@@ -187,16 +191,20 @@ class PersonStream:
                  and stayed(self.regions, self.history))  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
-        # where something moves, the sweep's step looks there instead of at its own tile
+        # where something moves, the sweep's step looks there instead of at its own tile,
+        # but never for more than STARVED_STEPS steps in a row: then both run
         place = self._place_to_look(moved, i) if sweep else ()
+        own = sweep and (not place or self._places_in_row >= STARVED_STEPS)
+        if sweep:
+            self._places_in_row = 0 if own else self._places_in_row + 1
         if whole or sweep:
             self._looked = i
         plan = ProposalPlan(
             whole=whole, glance=whole and not search, sweep=self._sweep_step,
-            sweep_frames=o.sweep_frames if sweep and not place else 0,
+            sweep_frames=o.sweep_frames if own else 0,
             focus=self.lost_at + (self._search_places() if whole else ()), moved=place,
         )  # fmt: skip
-        if sweep and not place:
+        if own:
             self._sweep_step += 1
             if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
                 if not self._found_in_sweep and self.sweep_period * 2 <= o.sweep_max_frames:
@@ -257,7 +265,8 @@ class PersonStream:
         self, moved: np.ndarray | None, i: int
     ) -> tuple[tuple[float, float, float], ...]:
         """The largest moving place not resting (one a tile looked at in the last
-        ``MOTION_REST`` frames), which then rests; () for none."""
+        ``MOTION_REST`` frames, or ``REST_STEPS`` sweep steps where those are longer), which
+        then rests; () for none."""
         if moved is None or len(moved) == 0:
             return ()
         self._resting = rest = self._resting[self._resting[:, 3] > i]
@@ -267,7 +276,8 @@ class PersonStream:
         if not awake.any():
             return ()
         place = moved[int(np.argmax(awake))]
-        self._resting = np.concatenate([self._resting, [[*place, i + MOTION_REST]]])
+        until = i + max(MOTION_REST, REST_STEPS * self.backoff)
+        self._resting = np.concatenate([self._resting, [[*place, until]]])
         return ((float(place[0]), float(place[1]), float(place[2])),)
 
     def _search_places(self) -> tuple[tuple[float, float, float], ...]:
@@ -294,7 +304,11 @@ class PersonStream:
         )
 
 
+# sweep steps in a row a moving place may take before the sweep's own tile runs beside it
+# (something that keeps moving where nobody is, a screen, would otherwise stop the sweep)
+STARVED_STEPS = 3
 MOTION_REST = 8  # frames a moving place that was looked at waits before another look
+REST_STEPS = 2  # ... or this many sweep steps, if longer (once the sweep has backed off)
 MOTION_REST_SIDE = 192.0  # px: a place within half of this of a resting one's centre rests too
 SEARCH_HISTORY = 6  # frames a person must have been followed to be searched for
 SEARCH_SKIP = 2  # latest frames left out of its velocity (a person being hidden drifts)
