@@ -192,17 +192,16 @@ def stage12(
     return poses, (time.perf_counter() - t0) * 1e3 / max(frames, 1)
 
 
-def stage3(
+def tracked(
     poses: Sequence[FramePoses],
     scene: Sequence[Walker],
     bg: np.ndarray,
     fps: float,
     changes: dict[str, Any] | None = None,
     fov_deg: float = 60.0,
-) -> tuple[IdentityScores, int]:
+) -> Iterator[tuple[Truth, list[Any]]]:
     """Stage III over recorded poses (the worker's tracker; ``changes``: TrackerOptions
-    fields to set, e.g. ``{"coast_s": 1.5}``) → identity scores against the truth (OKS ≥ 0.5
-    on the joints in sight) and the number of ids it gave out."""
+    fields to set, e.g. ``{"coast_s": 1.5}``): each frame's truth and tracked people."""
     from xnect.process import stage3_tracker
 
     h, w = bg.shape[:2]
@@ -211,11 +210,25 @@ def stage3(
         inner = tracker._tracker  # type: ignore[attr-defined]
         inner.options = replace(inner.options, **changes)
         inner.reset()
-    t_ids, o_ids, sims = [], [], []
     for t, ((frame, truth), p) in enumerate(
         zip(video(scene, bg, len(poses), fps), poses, strict=True)
     ):
         people, _ = tracker.update(frame, p, round(t * 1e6 / fps))
+        yield truth, people
+
+
+def stage3(
+    poses: Sequence[FramePoses],
+    scene: Sequence[Walker],
+    bg: np.ndarray,
+    fps: float,
+    changes: dict[str, Any] | None = None,
+    fov_deg: float = 60.0,
+) -> tuple[IdentityScores, int]:
+    """Stage III over recorded poses (``tracked``) → identity scores against the truth (OKS
+    ≥ 0.5 on the joints in sight) and the number of ids it gave out."""
+    t_ids, o_ids, sims = [], [], []
+    for truth, people in tracked(poses, scene, bg, fps, changes, fov_deg):
         kp = np.array([q.joints_2d for q in people], float)
         kp = kp[:, COCO_INDEX] if len(kp) else np.zeros((0, 17, 2))
         t_ids.append(truth.ids)

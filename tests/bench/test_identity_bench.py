@@ -103,6 +103,30 @@ def test_a_small_walker_first_seen_at_the_frames_edge_is_followed_by_stage3(
     assert ids == 1 and scores.recall >= 0.9 and scores.precision >= 0.95
 
 
+def test_a_new_track_s_first_frames_shake_less_when_refined(pool, estimator) -> None:
+    # A track's first frames are fitted afresh (fresh_frames); the initialisation alone fits
+    # the local angles to the 3D prediction only, and the joints shook. Refined by the
+    # per-frame fit from there (young_refine, the default): this walker's young frames
+    # 31.9 → 8.9 mm per frame² (median), the same frames matched.
+    pic, keypoints = identity.scaled(*pool[3], 120)
+    walker = identity.Walker(pic, keypoints, 0.7 * SIZE[1], -float(pic.shape[1]), 0, 3.5)
+    bg, frames = identity.background(SIZE), 40
+    poses, _ = identity.stage12(estimator, [walker], bg, frames, FPS)
+
+    def young_jitter(refine: bool) -> float:
+        """Median joint acceleration (mm per frame²) of the track's frames 2-10."""
+        out = identity.tracked(poses, [walker], bg, FPS, {"young_refine": refine})
+        joints = [np.asarray(ps[0].joints_3d) for _, ps in out if ps]
+        rel = np.stack([j - j[:1] for j in joints])
+        acc = np.linalg.norm(rel[2:11] - 2 * rel[1:10] + rel[:9], axis=-1).mean(axis=-1)
+        return float(np.median(acc) * 1e3)
+
+    refined, fresh_only = young_jitter(True), young_jitter(False)
+    assert refined <= 0.5 * fresh_only, f"{refined:.1f} against {fresh_only:.1f} mm/frame²"
+    scores, ids = identity.stage3(poses, [walker], bg, FPS)
+    assert ids == 1 and scores.recall >= 0.9 and scores.precision >= 0.95
+
+
 def _in_sight(truth: Any, walker: int) -> int:
     ids = truth.ids.tolist()
     return int((truth.keypoints[ids.index(walker), :, 2] > 0).sum()) if walker in ids else 0

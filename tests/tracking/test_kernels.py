@@ -405,6 +405,14 @@ def test_fit_tracks_is_warm_start_then_fit_then_clip() -> None:
     res = fit(_warm_start(prev, prob, cam)[0], prob, cam, max_iter=3)
     np.testing.assert_allclose(got, clip_to_limits(res.theta), atol=1e-12)
     np.testing.assert_allclose(rms, res.rms_3d, atol=1e-12)
+    # from a start pose of its own (a young track's fresh one): the same temporal terms
+    start = clip_to_limits(prev + rng.normal(0, 0.2, prev.shape))
+    got, rms = fit_tracks(rows, fields, rest, unit, cam, start=start)
+    res = fit(_warm_start(start, prob, cam)[0], prob, cam, max_iter=3)
+    np.testing.assert_allclose(got, clip_to_limits(res.theta), atol=1e-12)
+    np.testing.assert_allclose(rms, res.rms_3d, atol=1e-12)
+    with pytest.raises(ValueError, match="start expected shape"):
+        fit_tracks(rows, fields, rest, unit, cam, start=start[:2])
 
 
 def test_posed_tracks_is_the_learnt_bones_then_posed() -> None:

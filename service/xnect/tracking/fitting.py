@@ -314,21 +314,26 @@ def fit_tracks(
     camera: Camera,
     weights: FitWeights = FitWeights(),
     max_iter: int = 3,
+    start: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A tracker's per-frame fit of the tracks at rows (R,) that have a pose, in one compiled
     call (``kernels.track_fit``): the problem as ``FitProblem.new`` builds it from each
     track's learnt bones (``bone_sum`` / ``bone_count``, else rest_lengths (J,) along
     rest_unit (J, 3)), filtered input (``in_3d`` where ``finite_3d``, ``in_2d``, ``conf``)
-    and ``scale``; the warm start from its last pose ``theta`` (its root translation in
-    closed form, as ``translation_from_2d``); ``fit`` (LM, all DOFs) with
-    the temporal terms of ``theta`` and ``theta_prev`` (where ``has_prev``); the result
-    clipped into the limits. tracks: those fields of the track table by name. Returns θ
-    (R, D) and ``FitResult.rms_3d`` (R,)."""
+    and ``scale``; the start from its last pose ``theta``, or from ``start`` (R, D) where
+    given (its root translation in closed form, as ``translation_from_2d``); ``fit`` (LM,
+    all DOFs) with the temporal terms of ``theta`` and ``theta_prev`` (where ``has_prev``);
+    the result clipped into the limits. tracks: those fields of the track table by name.
+    Returns θ (R, D) and ``FitResult.rms_3d`` (R,)."""
     t = tracks
+    nd = t["theta"].shape[1]
+    begin = np.zeros((0, nd)) if start is None else np.ascontiguousarray(start, np.float64)
+    if start is not None and begin.shape != (len(rows), nd):
+        raise ValueError(f"fit_tracks: start expected shape {(len(rows), nd)}, got {begin.shape}")
     return kernels.track_fit(
         rows, t["bone_sum"], t["bone_count"], rest_lengths, rest_unit, t["finite_3d"],
         t["in_3d"], t["in_2d"], t["conf"], JOINT_WEIGHTS_2D, t["scale"], t["theta"],
-        t["theta_prev"], t["has_prev"], _camera(camera), _PARENTS, JOINT_DOFS, DOF_JOINT,
+        t["theta_prev"], t["has_prev"], begin, _camera(camera), _PARENTS, JOINT_DOFS, DOF_JOINT,
         DOF_AXIS, _ROTATION, DOF_LAYOUT.lower, DOF_LAYOUT.upper, _TZ, _reg_weights(weights),
         _ALL_DOFS, weights.w3d, weights.w2d, max_iter, *_LM_DEFAULTS,
     )  # fmt: skip

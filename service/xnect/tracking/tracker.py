@@ -99,7 +99,12 @@ class TrackerOptions:
     partly hidden, starts from a pose fitted to what was in sight, and with bones and size
     still being learnt a warm start stays near it (the labelled walkers entering at the
     frame's edge: Stage III's 2D joints 20–40 px off the model's for a hundred frames).
-    fit_iterations: LM iterations per frame. recovery_rms /
+    young_refine: after the first frame, that fresh pose is then refined by the per-frame
+    fit (``fit_iterations`` of LM on all terms, as for older tracks, from the fresh pose
+    instead of the last one): the initialisation alone fits the local angles to the 3D
+    prediction only, and joints shook about 8× as much as later (the labelled walkers'
+    joints at ages 5–10 frames 42.7 → 11.4 mm per frame², median). fit_iterations: LM
+    iterations per frame. recovery_rms /
     recovery_frames: a track whose fitted skeleton stays farther than recovery_rms metres
     (RMS over joints) from the 3D prediction for recovery_frames frames is re-initialised
     under a new id. (The paper thresholds the E3D/Elim gradients; at the optimum they balance
@@ -141,6 +146,7 @@ class TrackerOptions:
     appearance_max_covered: float = 0.3
     bone_frames: int = 10
     fresh_frames: int = 10
+    young_refine: bool = True
     fit_iterations: int = 3
     recovery_rms: float = 0.35
     recovery_frames: int = 30
@@ -589,21 +595,28 @@ class Tracker:
 
     def _fit(self, seen: np.ndarray) -> None:
         """One batched skeleton fit of the seen tracks that have a pose; the two-step
-        initialisation of those that have none or are young (``fresh_frames``); tracks whose
-        fit stays far from the 3D prediction (``recovery_rms`` for ``recovery_frames``) start
+        initialisation of those that have none or are young (``fresh_frames``), the young
+        ones' then refined by the same per-frame fit (``young_refine``); tracks whose fit
+        stays far from the 3D prediction (``recovery_rms`` for ``recovery_frames``) start
         again under a new id."""
         opt, tk = self.options, self._tracks
         fresh = ~tk.has_theta[seen] | (tk.frames[seen] <= opt.fresh_frames)
         new, old = seen[fresh], seen[~fresh]
+        fields = {k: getattr(tk, k) for k in _FIT_FIELDS}
         if len(new):
-            res = initialise(self._problem(new), self.camera, opt.weights)
-            tk.theta[new], tk.has_theta[new] = clip_to_limits(res.theta), True
+            start = clip_to_limits(initialise(self._problem(new), self.camera, opt.weights).theta)
+            refine = tk.has_theta[new] & opt.young_refine
+            young = new[refine]
+            if len(young):  # LM from the fresh start (on the 2D as well), not from last frame
+                start[refine], _ = fit_tracks(young, fields, _REST_LENGTHS, _REST_UNIT,
+                                              self.camera, opt.weights, opt.fit_iterations,
+                                              start=start[refine])  # fmt: skip
+            tk.theta[new], tk.has_theta[new] = start, True
             tk.has_prev[new], tk.bad_frames[new] = False, 0
         if not len(old):
             return
         # Warm start: last frame's pose, re-placed in closed form on this frame's 2D (the root
         # moves most between frames; LM then refines everything). One compiled call.
-        fields = {k: getattr(tk, k) for k in _FIT_FIELDS}
         theta, rms_3d = fit_tracks(old, fields, _REST_LENGTHS, _REST_UNIT, self.camera,
                                    opt.weights, opt.fit_iterations)  # fmt: skip
         tk.theta_prev[old], tk.has_prev[old] = tk.theta[old], True
