@@ -10,7 +10,7 @@ labelled in that frame. A person with fewer than ``MIN_JOINTS`` labelled joints 
 that frame's truth. Frames go through JPEG as a video's would.
 
 Stage I/II run once as a tracked stream (the proposal schedule, as ``xnect process``);
-Stage III is replayed over those poses, so tracker settings compare on the same input.
+Stage III is replayed over those poses (``tracked``), so tracker settings compare on the same input.
 Prints recall, precision, IDF1, identity switches and fragmentations (`xnect.evaluation`).
 """
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -217,18 +217,11 @@ def tracked(
         yield truth, people
 
 
-def stage3(
-    poses: Sequence[FramePoses],
-    scene: Sequence[Walker],
-    bg: np.ndarray,
-    fps: float,
-    changes: dict[str, Any] | None = None,
-    fov_deg: float = 60.0,
-) -> tuple[IdentityScores, int]:
-    """Stage III over recorded poses (``tracked``) → identity scores against the truth (OKS
-    ≥ 0.5 on the joints in sight) and the number of ids it gave out."""
+def scored(frames: Iterable[tuple[Truth, list[Any]]]) -> tuple[IdentityScores, int]:
+    """Each frame's truth and tracked people (``tracked``) → identity scores against the
+    truth (OKS ≥ 0.5 on the joints in sight) and the number of ids given out."""
     t_ids, o_ids, sims = [], [], []
-    for truth, people in tracked(poses, scene, bg, fps, changes, fov_deg):
+    for truth, people in frames:
         kp = np.array([q.joints_2d for q in people], float)
         kp = kp[:, COCO_INDEX] if len(kp) else np.zeros((0, 17, 2))
         t_ids.append(truth.ids)
@@ -304,7 +297,7 @@ def run(
         "walkers": count, "size": list(size), "picture_heights_px": list(heights),
         "frames": frames, "fps": fps, "seed": seed,
         "stage12_ms_per_frame": round(ms, 1),
-        "identity": scores_json(*stage3(poses, scene, bg, fps)),
+        "identity": scores_json(*scored(tracked(poses, scene, bg, fps))),
         "recall_by_share_in_sight": {
             "tracked": recall_by_visibility(sampled, truths, scene),
             "every_pass": recall_by_visibility(photos, truths, scene),

@@ -71,7 +71,7 @@ def test_two_people_crossing_keep_their_ids(pool, estimator) -> None:
     hidden = [i for i, t in enumerate(truths) if 0 not in t.ids]
     assert len(hidden) >= 3 and hidden[0] > 0 and hidden[-1] < frames - 20  # out and back
     poses, _ = identity.stage12(estimator, scene, bg, frames, FPS)
-    scores, ids = identity.stage3(poses, scene, bg, FPS)
+    scores, ids = identity.scored(identity.tracked(poses, scene, bg, FPS))
     assert scores.switches == 0
     assert scores.ids_per_person == 1.0
     assert ids == 2
@@ -99,7 +99,7 @@ def test_a_small_walker_first_seen_at_the_frames_edge_is_followed_by_stage3(
     first = next(t for t, p in enumerate(poses) if len(p))
     truth = identity.render([walker], bg, first, FPS)[1]
     assert _in_sight(truth, 0) < (walker.keypoints[:, 2] > 0).sum()  # found partly outside
-    scores, ids = identity.stage3(poses, [walker], bg, FPS)
+    scores, ids = identity.scored(identity.tracked(poses, [walker], bg, FPS))
     assert ids == 1 and scores.recall >= 0.9 and scores.precision >= 0.95
 
 
@@ -123,7 +123,7 @@ def test_a_new_track_s_first_frames_shake_less_when_refined(pool, estimator) -> 
 
     refined, fresh_only = young_jitter(True), young_jitter(False)
     assert refined <= 0.5 * fresh_only, f"{refined:.1f} against {fresh_only:.1f} mm/frame²"
-    scores, ids = identity.stage3(poses, [walker], bg, FPS)
+    scores, ids = identity.scored(identity.tracked(poses, [walker], bg, FPS))
     assert ids == 1 and scores.recall >= 0.9 and scores.precision >= 0.95
 
 
