@@ -73,11 +73,28 @@ def test_a_followed_person_stays_through_a_dip_of_its_presence_flag() -> None:
     opt = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.3)
     flags = np.array([0.9, 0.4, 0.2, 0.9, 0.4, 0.2])
     followed = np.array([True, True, True, False, False, False])
-    assert present(flags, followed, opt).tolist() == [True, True, False, True, False, False]
+    scores = np.array([np.nan, np.nan, np.nan, 0.6, 0.6, 0.6])
+    assert present(flags, followed, scores, opt).tolist() == [True, True, False, True, False,
+                                                              False]  # fmt: skip
     same = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.5)
-    assert present(flags, followed, same).tolist() == [True, False, False, True, False, False]
+    assert present(flags, followed, scores, same).tolist() == [True, False, False, True, False,
+                                                               False]  # fmt: skip
     with pytest.raises(ValueError, match="min_follow_flag"):
         EstimatorOptions(min_pose_flag=0.4, min_follow_flag=0.6)
+
+
+def test_a_new_person_from_a_weak_proposal_needs_a_surer_flag() -> None:
+    """A proposal whose MoveNet score is below weak_score needs BlazePose's flag ≥
+    weak_pose_flag (a mocap camera on a wall: score 0.22, flag 0.74); followed people and
+    stronger proposals keep their thresholds."""
+    opt = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.3, weak_score=0.3,
+                           weak_pose_flag=0.8)  # fmt: skip
+    flags = np.array([0.74, 0.84, 0.74, 0.4, 0.74])
+    followed = np.array([False, False, False, True, True])
+    scores = np.array([0.22, 0.22, 0.35, np.nan, 0.22])
+    assert present(flags, followed, scores, opt).tolist() == [False, True, True, True, True]
+    with pytest.raises(ValueError, match="weak_pose_flag"):
+        EstimatorOptions(min_pose_flag=0.5, weak_pose_flag=0.4)
 
 
 def test_regions_keep_people_found_across_a_real_video(estimator: Any, vtest_avi: Path) -> None:

@@ -54,7 +54,8 @@ LANDMARK_VARIANTS = ("lite", "full", "heavy")
 class EstimatorOptions:
     """landmarks: BlazePose variant; proposals: the proposal stage's tiling and thresholds;
     min_pose_flag: BlazePose 'person present' threshold for a new person, min_follow_flag
-    for a person followed from the previous frame (``present``); max_people: most people
+    for a person followed from the previous frame, weak_pose_flag for a new person whose
+    proposal's MoveNet person score is below weak_score (``present``); max_people: most people
     per frame (a bound on the work, not on what the proposals can find); same_person: a
     proposal whose centre lies closer than this fraction of a followed region's size is that
     person (a proposal of the followed person itself lies within 0.075 of the side on the
@@ -72,6 +73,8 @@ class EstimatorOptions:
     proposals: ProposalOptions = field(default_factory=ProposalOptions)
     min_pose_flag: float = 0.5
     min_follow_flag: float = 0.3
+    weak_score: float = 0.25
+    weak_pose_flag: float = 0.8
     max_people: int = 64
     same_person: float = 0.2
     same_pose: float = 0.5
@@ -89,6 +92,11 @@ class EstimatorOptions:
             raise ValueError(
                 "min_follow_flag, min_pose_flag: expected 0 ≤ follow ≤ pose ≤ 1, got "
                 f"{self.min_follow_flag}, {self.min_pose_flag}"
+            )
+        if not (0.0 <= self.weak_score <= 1.0 and self.min_pose_flag <= self.weak_pose_flag <= 1.0):
+            raise ValueError(
+                "weak_score, weak_pose_flag: expected 0 ≤ weak_score ≤ 1 and min_pose_flag ≤ "
+                f"weak_pose_flag ≤ 1, got {self.weak_score}, {self.weak_pose_flag}"
             )
         if self.landmark_lanes < 0:
             raise ValueError(f"landmark_lanes: expected ≥ 0, got {self.landmark_lanes}")
@@ -211,7 +219,7 @@ class DefaultEstimator:
             flag = batch.pose_flag[sl]
             # a prior region without a detection scores by BlazePose's own presence flag
             score = np.where(np.isnan(sc), flag, sc)
-            keep = present(flag, np.arange(n) < len(k), self.options)
+            keep = present(flag, np.arange(n) < len(k), sc, self.options)
             keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
                                          self.options.same_pose)  # fmt: skip
             half = r.size[:, None] / 2.0
@@ -302,16 +310,25 @@ def _stack(r: Rois) -> np.ndarray:
     return np.concatenate([r.center, r.size[:, None], r.rotation[:, None]], axis=1)
 
 
-def present(flags: np.ndarray, followed: np.ndarray, options: EstimatorOptions) -> np.ndarray:
+def present(
+    flags: np.ndarray, followed: np.ndarray, scores: np.ndarray, options: EstimatorOptions
+) -> np.ndarray:
     """(P,) bool: which landmarked regions hold a person, by BlazePose's presence flags (P,)
     with hysteresis: a person followed into the frame (followed (P,) bool: its region came
     from the previous frame) stays while its flag is at least ``min_follow_flag``, a new one
-    needs ``min_pose_flag``. Small people's flags dip below 0.5 for a frame or two while they
-    walk; each dip lost them until the sweep came back (vtest.avi: 85.1 → 87.8 % of the
-    people that every pass on every frame finds, ids 42 → 37)."""
-    return np.asarray(
-        flags >= np.where(followed, options.min_follow_flag, options.min_pose_flag), bool
-    )
+    needs ``min_pose_flag``, or ``weak_pose_flag`` where its proposal's MoveNet person score
+    (scores (P,); NaN where there is none) is below ``weak_score``. Small people's flags dip
+    below 0.5 for a frame or two while they walk; each dip lost them until the sweep came
+    back (vtest.avi: 85.1 → 87.8 % of the people that every pass on every frame finds, ids
+    42 → 37). Weak proposals: a mocap camera on the MediaPipe benchmark's wall came in at
+    0.21–0.23 with flags 0.74 and 0.78 and, once followed, stayed at 0.93–0.96 (a ghost in
+    26 of 300 frames). The 24 true people in crowd photos and walker frames that scored
+    below 0.25 had flags of 0.84 and more; in vtest.avi's photos (every 10th frame) the rule
+    drops 2 far walkers of 446 people and the camera tripod (below 0.3 it dropped 5)."""
+    weak = ~followed & (np.nan_to_num(scores, nan=1.0) < options.weak_score)
+    need = np.where(followed, options.min_follow_flag,
+                    np.where(weak, options.weak_pose_flag, options.min_pose_flag))  # fmt: skip
+    return np.asarray(flags >= need, bool)
 
 
 def distinct_people(
