@@ -97,6 +97,21 @@ def test_a_new_person_from_a_weak_proposal_needs_a_surer_flag() -> None:
         EstimatorOptions(min_pose_flag=0.5, weak_pose_flag=0.4)
 
 
+def test_the_one_person_clip_has_one_person_in_every_frame(
+    estimator: Any, shared_data: Path
+) -> None:
+    """The MediaPipe benchmark's clip (a real person, the camera panning and zooming) as a
+    tracked stream: nobody else in any frame. A red mocap camera on the wall came in as a
+    weak proposal (MoveNet 0.21-0.23) that BlazePose flagged at 0.74-0.78: a second person in
+    26 of 300 frames until weak proposals needed a surer flag."""
+    from xnect_bench.runtime import panned_person_frames
+
+    stream = PersonStream()
+    counts = [len(stream.estimate(estimator, f).scores)
+              for f in panned_person_frames(shared_data)]  # fmt: skip
+    assert min(counts) == 1 and max(counts) == 1, f"{sum(c != 1 for c in counts)} frames"
+
+
 def test_regions_keep_people_found_across_a_real_video(estimator: Any, vtest_avi: Path) -> None:
     """vtest.avi: small walking people. Every proposal pass alone on each frame, the same with
     the previous frame's regions, and the tracked-stream schedule (proposals only now and
