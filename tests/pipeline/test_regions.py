@@ -9,7 +9,13 @@ import cv2
 import numpy as np
 import pytest
 from xnect.pipeline.blazepose import Rois
-from xnect.pipeline.perframe import EstimatorOptions, distinct_people, merge_regions, present
+from xnect.pipeline.perframe import (
+    EstimatorOptions,
+    cut_by_frame,
+    distinct_people,
+    merge_regions,
+    present,
+)
 from xnect.pipeline.schedule import PersonStream
 from xnect.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_OFFSETS
 
@@ -74,25 +80,32 @@ def test_a_followed_person_stays_through_a_dip_of_its_presence_flag() -> None:
     flags = np.array([0.9, 0.4, 0.2, 0.9, 0.4, 0.2])
     followed = np.array([True, True, True, False, False, False])
     scores = np.array([np.nan, np.nan, np.nan, 0.6, 0.6, 0.6])
-    assert present(flags, followed, scores, opt).tolist() == [True, True, False, True, False,
-                                                              False]  # fmt: skip
+    inside = np.zeros(6, bool)
+    assert present(flags, followed, scores, inside, opt).tolist() == [True, True, False, True,
+                                                                      False, False]  # fmt: skip
     same = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.5)
-    assert present(flags, followed, scores, same).tolist() == [True, False, False, True, False,
-                                                               False]  # fmt: skip
+    assert present(flags, followed, scores, inside, same).tolist() == [True, False, False, True,
+                                                                       False, False]  # fmt: skip
     with pytest.raises(ValueError, match="min_follow_flag"):
         EstimatorOptions(min_pose_flag=0.4, min_follow_flag=0.6)
 
 
 def test_a_new_person_from_a_weak_proposal_needs_a_surer_flag() -> None:
-    """A proposal whose MoveNet score is below weak_score needs BlazePose's flag ≥
-    weak_pose_flag (a mocap camera on a wall: score 0.22, flag 0.74); followed people and
-    stronger proposals keep their thresholds."""
+    """A proposal inside the frame whose MoveNet score is below weak_score needs BlazePose's
+    flag ≥ weak_pose_flag (a mocap camera on a wall: score 0.22, flag 0.74); followed people,
+    stronger proposals and regions cut by the frame's edge (someone walking in) keep their
+    thresholds."""
     opt = EstimatorOptions(min_pose_flag=0.5, min_follow_flag=0.3, weak_score=0.3,
                            weak_pose_flag=0.8)  # fmt: skip
-    flags = np.array([0.74, 0.84, 0.74, 0.4, 0.74])
-    followed = np.array([False, False, False, True, True])
-    scores = np.array([0.22, 0.22, 0.35, np.nan, 0.22])
-    assert present(flags, followed, scores, opt).tolist() == [False, True, True, True, True]
+    flags = np.array([0.74, 0.84, 0.74, 0.4, 0.74, 0.74])
+    followed = np.array([False, False, False, True, True, False])
+    scores = np.array([0.22, 0.22, 0.35, np.nan, 0.22, 0.22])
+    r = rois([(100, 100, 50, 0.0)] * 5 + [(10, 100, 50, 0.0)])
+    cut = cut_by_frame(r, (480, 640, 3))
+    assert cut.tolist() == [False] * 5 + [True]
+    assert present(flags, followed, scores, cut, opt).tolist() == [False, True, True, True, True,
+                                                                   True]  # fmt: skip
+    assert cut_by_frame(rois([(620, 100, 50, 0.0), (300, 470, 30, 0.0)]), (480, 640)).all()
     with pytest.raises(ValueError, match="weak_pose_flag"):
         EstimatorOptions(min_pose_flag=0.5, weak_pose_flag=0.4)
 

@@ -219,7 +219,7 @@ class DefaultEstimator:
             flag = batch.pose_flag[sl]
             # a prior region without a detection scores by BlazePose's own presence flag
             score = np.where(np.isnan(sc), flag, sc)
-            keep = present(flag, np.arange(n) < len(k), sc, self.options)
+            keep = present(flag, np.arange(n) < len(k), sc, cut_by_frame(r, f.shape), self.options)
             keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
                                          self.options.same_pose)  # fmt: skip
             half = r.size[:, None] / 2.0
@@ -311,24 +311,37 @@ def _stack(r: Rois) -> np.ndarray:
 
 
 def present(
-    flags: np.ndarray, followed: np.ndarray, scores: np.ndarray, options: EstimatorOptions
+    flags: np.ndarray,
+    followed: np.ndarray,
+    scores: np.ndarray,
+    cut: np.ndarray,
+    options: EstimatorOptions,
 ) -> np.ndarray:
     """(P,) bool: which landmarked regions hold a person, by BlazePose's presence flags (P,)
     with hysteresis: a person followed into the frame (followed (P,) bool: its region came
     from the previous frame) stays while its flag is at least ``min_follow_flag``, a new one
     needs ``min_pose_flag``, or ``weak_pose_flag`` where its proposal's MoveNet person score
-    (scores (P,); NaN where there is none) is below ``weak_score``. Small people's flags dip
-    below 0.5 for a frame or two while they walk; each dip lost them until the sweep came
-    back (vtest.avi: 85.1 → 87.8 % of the people that every pass on every frame finds, ids
-    42 → 37). Weak proposals: a mocap camera on the MediaPipe benchmark's wall came in at
-    0.21–0.23 with flags 0.74 and 0.78 and, once followed, stayed at 0.93–0.96 (a ghost in
-    26 of 300 frames). The 24 true people in crowd photos and walker frames that scored
-    below 0.25 had flags of 0.84 and more; in vtest.avi's photos (every 10th frame) the rule
-    drops 2 far walkers of 446 people and the camera tripod (below 0.3 it dropped 5)."""
-    weak = ~followed & (np.nan_to_num(scores, nan=1.0) < options.weak_score)
+    (scores (P,); NaN where there is none) is below ``weak_score`` and its region lies inside
+    the frame (cut (P,) bool: the region crosses the frame's edge; someone walking in scores
+    low on both). Small people's flags dip below 0.5 for a frame or two while they walk;
+    each dip lost them until the sweep came back (vtest.avi: 85.1 → 87.8 % of the people
+    that every pass on every frame finds, ids 42 → 37). Weak proposals: a mocap camera on
+    the MediaPipe benchmark's wall came in at 0.21–0.23 with flags 0.74 and 0.78 and, once
+    followed, stayed at 0.93–0.96 (a ghost in 26 of 300 frames). The 24 true people in crowd
+    photos and walker frames that scored below 0.25 had flags of 0.84 and more; a 120 px
+    walker half in at the frame's edge came in at 0.58 and 0.72."""
+    weak = ~followed & ~cut & (np.nan_to_num(scores, nan=1.0) < options.weak_score)
     need = np.where(followed, options.min_follow_flag,
                     np.where(weak, options.weak_pose_flag, options.min_pose_flag))  # fmt: skip
     return np.asarray(flags >= need, bool)
+
+
+def cut_by_frame(rois: Rois, shape: tuple[int, ...]) -> np.ndarray:
+    """(P,) bool: whether each region's square (centre ± side / 2, px) crosses the edge of a
+    frame of shape (H, W, ...)."""
+    half = rois.size[:, None] / 2.0
+    size = np.array([shape[1], shape[0]], float)
+    return np.asarray(((rois.center - half < 0) | (rois.center + half > size)).any(axis=1))
 
 
 def distinct_people(
