@@ -10,7 +10,8 @@ labelled in that frame. A person with fewer than ``MIN_JOINTS`` labelled joints 
 that frame's truth. Frames go through JPEG as a video's would.
 
 Stage I/II run once as a tracked stream (the proposal schedule, as ``xnect process``);
-Stage III is replayed over those poses (``tracked``), so tracker settings compare on the same input.
+Stage III is replayed over those poses (``tracked``), so tracker settings compare on the
+same input.
 Prints recall, precision, IDF1, identity switches and fragmentations (`xnect.evaluation`).
 """
 

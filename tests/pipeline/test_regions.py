@@ -100,12 +100,13 @@ def test_a_new_person_from_a_weak_proposal_needs_a_surer_flag() -> None:
     flags = np.array([0.74, 0.84, 0.74, 0.4, 0.74, 0.74])
     followed = np.array([False, False, False, True, True, False])
     scores = np.array([0.22, 0.22, 0.35, np.nan, 0.22, 0.22])
-    r = rois([(100, 100, 50, 0.0)] * 5 + [(10, 100, 50, 0.0)])
-    cut = cut_by_frame(r, (480, 640, 3))
+    boxes = np.array([(75, 75, 125, 125)] * 5 + [(-15, 75, 35, 125)], float)
+    cut = cut_by_frame(boxes, (480, 640, 3))
     assert cut.tolist() == [False] * 5 + [True]
     assert present(flags, followed, scores, cut, opt).tolist() == [False, True, True, True, True,
                                                                    True]  # fmt: skip
-    assert cut_by_frame(rois([(620, 100, 50, 0.0), (300, 470, 30, 0.0)]), (480, 640)).all()
+    assert cut_by_frame(np.array([(595, 75, 645, 125), (285, 455, 315, 485)], float),
+                        (480, 640)).all()  # fmt: skip
     with pytest.raises(ValueError, match="weak_pose_flag"):
         EstimatorOptions(min_pose_flag=0.5, weak_pose_flag=0.4)
 

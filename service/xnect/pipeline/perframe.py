@@ -219,11 +219,12 @@ class DefaultEstimator:
             flag = batch.pose_flag[sl]
             # a prior region without a detection scores by BlazePose's own presence flag
             score = np.where(np.isnan(sc), flag, sc)
-            keep = present(flag, np.arange(n) < len(k), sc, cut_by_frame(r, f.shape), self.options)
-            keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
-                                         self.options.same_pose)  # fmt: skip
             half = r.size[:, None] / 2.0
             boxes = np.concatenate([r.center - half, r.center + half], axis=1)
+            keep = present(flag, np.arange(n) < len(k), sc, cut_by_frame(boxes, f.shape),
+                           self.options)  # fmt: skip
+            keep[keep] = distinct_people(joints_2d[sl][keep], confidence[sl][keep], score[keep],
+                                         self.options.same_pose)  # fmt: skip
             results.append(
                 FramePoses(
                     joints_2d=joints_2d[sl][keep].astype(np.float32),
@@ -336,12 +337,11 @@ def present(
     return np.asarray(flags >= need, bool)
 
 
-def cut_by_frame(rois: Rois, shape: tuple[int, ...]) -> np.ndarray:
-    """(P,) bool: whether each region's square (centre ± side / 2, px) crosses the edge of a
-    frame of shape (H, W, ...)."""
-    half = rois.size[:, None] / 2.0
+def cut_by_frame(boxes: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """(P,) bool: whether each box (P, 4) x0, y0, x1, y1 px (a region's square) crosses the
+    edge of a frame of shape (H, W, ...)."""
     size = np.array([shape[1], shape[0]], float)
-    return np.asarray(((rois.center - half < 0) | (rois.center + half > size)).any(axis=1))
+    return np.asarray(((boxes[:, :2] < 0) | (boxes[:, 2:] > size)).any(axis=1))
 
 
 def distinct_people(

@@ -326,10 +326,10 @@ def fit_tracks(
     the result clipped into the limits. tracks: those fields of the track table by name.
     Returns θ (R, D) and ``FitResult.rms_3d`` (R,)."""
     t = tracks
-    nd = t["theta"].shape[1]
-    begin = np.zeros((0, nd)) if start is None else np.ascontiguousarray(start, np.float64)
-    if start is not None and begin.shape != (len(rows), nd):
-        raise ValueError(f"fit_tracks: start expected shape {(len(rows), nd)}, got {begin.shape}")
+    begin = t["theta"][rows] if start is None else np.ascontiguousarray(start, np.float64)
+    want = (len(rows), t["theta"].shape[1])
+    if begin.shape != want:
+        raise ValueError(f"fit_tracks: start expected shape {want}, got {begin.shape}")
     return kernels.track_fit(
         rows, t["bone_sum"], t["bone_count"], rest_lengths, rest_unit, t["finite_3d"],
         t["in_3d"], t["in_2d"], t["conf"], JOINT_WEIGHTS_2D, t["scale"], t["theta"],

@@ -1488,12 +1488,12 @@ def track_fit(
     tol: float, lam0: float, damping_floor: float,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """One frame's fit of the tracks at rows that have a pose (``fitting.fit_tracks``):
-    their problem (``track_problem``), a start pose re-placed on this frame's 2D
-    (``warm_start``; ``start`` (R, D) row by row, or last frame's θ where ``start`` has no
-    rows), the LM (``lm_fit``) with the temporal terms of their last two poses (theta_prev
-    where has_prev, else the last pose again), and the result clipped into the limits.
-    Returns θ (R, D) and each one's RMS distance (R,) metres of the fitted root-relative
-    joints from the 3D prediction."""
+    their problem (``track_problem``), their start poses (R, D) (last frame's θ, or a young
+    track's fresh one) re-placed on this frame's 2D (``warm_start``), the LM (``lm_fit``)
+    with the temporal terms of their last two poses (theta_prev where has_prev, else the
+    last pose again), and the result clipped into the limits. Returns θ (R, D) and each
+    one's RMS distance (R,) metres of the fitted root-relative joints from the 3D
+    prediction."""
     r = rows.shape[0]
     offsets, t3, w3, t2, w2 = track_problem(rows, bone_sum, bone_count, rest_lengths,
                                             rest_unit, finite_3d, in_3d, in_2d, conf,
@@ -1510,8 +1510,7 @@ def track_fit(
         has2[u] = has_prev[k]
         prev2[u] = theta_prev[k] if has_prev[k] else theta[k]
         sc[u] = scale[k]
-    begin = start if start.shape[0] == r else prev
-    theta0 = warm_start(begin, offsets, sc, t2, w2, camera, parents, dof_joint, dof_axis,
+    theta0 = warm_start(start, offsets, sc, t2, w2, camera, parents, dof_joint, dof_axis,
                         rotation)  # fmt: skip
     out, terms, _, _ = lm_fit(theta0, offsets, parents, sc, t3, np.sqrt(w3d * w3), t2,
                               np.sqrt(w2d * w2), camera, joint_dofs, dof_joint, dof_axis,
