@@ -3,14 +3,16 @@
 is gone, and the worker goes on: it answers a frame of a live session and takes a small
 clip. Then the disk is filled to within a few pages of a small clip's size, page by page: the
 upload itself, the flush when the file is closed, or the clip table's write may be the one that
-finds the disk full — each is a 507 (or the clip fits and is taken), never a 500. Needs to
-mount a tmpfs (root, as in the project's CI container); skipped otherwise."""
+finds the disk full — each is a 507 (or the clip fits and is taken), never a 500; a clip
+taken on that disk ends, done or failed with a reason. Needs to mount a tmpfs (root, as in
+the project's CI container); skipped otherwise."""
 
 from __future__ import annotations
 
 import errno
 import os
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -76,6 +78,16 @@ def _upload(http: httpx.Client, body: bytes) -> httpx.Response:
     return http.post("/v1/clips", content=body, headers={"Content-Type": "video/x-msvideo"})
 
 
+def _wait_ended(http: httpx.Client, clip_id: str, timeout: float = 60.0) -> None:
+    """Until the clip's job is done or failed with a reason (a full disk may fail it; before,
+    a job whose failure could not be written stayed "running" until a restart)."""
+    deadline = time.monotonic() + timeout
+    while (info := http.get(f"/v1/clips/{clip_id}").json())["state"] in ("queued", "running"):
+        assert time.monotonic() < deadline, info
+        time.sleep(0.05)
+    assert info["state"] == "done" or info["reason"], info
+
+
 def _fill(path: Path, leave: int) -> None:
     """Fill the file system of ``path`` (a new file there) until at most ``leave`` bytes are
     free."""
@@ -105,6 +117,8 @@ def test_a_disk_that_is_full_by_a_few_pages_gives_507s_never_a_500(
                 if r.status_code == 507:
                     assert "disk is full" in r.json()["detail"], r.text
                     assert not any((tiny_disk / "data" / "clips").rglob("*.partial"))
+                else:  # its job writes a result.partial until it ends: let it end first
+                    _wait_ended(http, r.json()["id"])
                 filler.unlink()
             assert 507 in answers, answers
             assert srv.proc is not None and srv.proc.poll() is None

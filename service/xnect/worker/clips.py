@@ -137,12 +137,18 @@ def probe_video(path: Path, max_width: int, max_height: int) -> VideoInfo:
 
 
 class ClipStore:
-    """SQLite job table plus the clip folders. Thread-safe (one connection, one lock)."""
+    """SQLite job table plus the clip folders. Thread-safe (one connection, one lock).
+
+    A failure that cannot be written (the disk is full: SQLite cannot grow its log) is kept
+    in memory, shown by ``get`` and ``list``, and written by the next ``flush`` that can
+    (the clip runner calls it between jobs); before, such a job stayed ``running`` until
+    the worker restarted."""
 
     def __init__(self, data_dir: Path) -> None:
         self.root = data_dir / "clips"
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        self._unwritten: dict[str, str] = {}  # clip id → the reason it failed
         self._db = sqlite3.connect(
             str(data_dir / "clips.db"), check_same_thread=False, isolation_level=None
         )
@@ -215,12 +221,18 @@ class ClipStore:
     def get(self, clip_id: str) -> ClipRow | None:
         with self._lock:
             r = self._db.execute("SELECT * FROM clips WHERE id=?", (clip_id,)).fetchone()
-        return ClipRow(**dict(r)) if r is not None else None
+            return self._row(r) if r is not None else None
 
     def list(self) -> list[ClipRow]:
         with self._lock:
             rows = self._db.execute("SELECT * FROM clips ORDER BY created_us").fetchall()
-        return [ClipRow(**dict(r)) for r in rows]
+            return [self._row(r) for r in rows]
+
+    def _row(self, r: sqlite3.Row) -> ClipRow:
+        row = dict(r)
+        if (reason := self._unwritten.get(row["id"])) is not None:
+            row.update(state="failed", reason=reason)
+        return ClipRow(**row)
 
     def counts(self) -> dict[str, int]:
         with self._lock:
@@ -259,7 +271,25 @@ class ClipStore:
         )  # fmt: skip
 
     def fail(self, clip_id: str, reason: str) -> None:
-        self._update(clip_id, state="failed", reason=reason)
+        """Mark the job failed; kept in memory if that cannot be written now (``flush``)."""
+        with self._lock:
+            self._unwritten[clip_id] = reason
+        self.flush()
+
+    def flush(self) -> None:
+        """Write the failures kept in memory, as far as the disk takes them."""
+        with self._lock:
+            for clip_id, reason in list(self._unwritten.items()):
+                try:
+                    self._db.execute(
+                        "UPDATE clips SET state='failed', reason=?, updated_us=? WHERE id=?",
+                        (reason, now_us(), clip_id),
+                    )
+                except (sqlite3.OperationalError, OSError) as exc:
+                    extra = {"clip": clip_id, "error": str(exc)}
+                    log.warning("clip failure not written yet", extra=extra)
+                    return
+                del self._unwritten[clip_id]
 
     def requeue(self, clip_id: str) -> None:
         self._update(clip_id, state="queued", frames_done=0, fps=None)
@@ -267,6 +297,7 @@ class ClipStore:
     def delete(self, clip_id: str) -> bool:
         with self._lock:
             cur = self._db.execute("DELETE FROM clips WHERE id=?", (clip_id,))
+            self._unwritten.pop(clip_id, None)
         shutil.rmtree(self.folder(clip_id), ignore_errors=True)
         return cur.rowcount > 0
 
@@ -333,6 +364,7 @@ class ClipRunner:
         self._has_queued = True
 
     def has_work(self) -> bool:
+        self.store.flush()
         if self.current is not None:
             return True
         if not self._has_queued and time.monotonic() - self._idle_checked < 2.0:
