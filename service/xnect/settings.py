@@ -139,6 +139,12 @@ class Settings(BaseSettings):
         description="a tracked stream's sweep looks first where the frame moves outside the "
         "people it follows (false: the frames are not used to plan the proposals)",
     )
+    proposal_apart: bool = Field(
+        True,
+        description="a tracked stream's sweep tiles run apart from its frames, on a thread of "
+        "their own; the people they find join a frame or two later (false: each frame waits "
+        "for its tile)",
+    )
     default_fov_deg: float = Field(
         DEFAULT_FOV_DEG, gt=1.0, lt=179.0, description="horizontal field of view without intrinsics"
     )

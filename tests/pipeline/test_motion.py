@@ -56,11 +56,14 @@ def test_moving_places_are_blobs_in_frame_pixels_largest_first() -> None:
     size = (640, 480)
     before = motion.thumbnail(_frame([]))
     after = motion.thumbnail(_frame([(400, 200, 40), (100, 60, 80), (600, 400, 4)]))
-    places = motion.moving_places(motion.unexplained_motion(before, after, None, size), size)
+    mask = motion.unexplained_motion(before, after, None, size)
+    places = motion.moving_places(motion.blobs(mask), mask.shape, size)
     assert places.shape == (2, 3)  # the 4 px square is a thumbnail pixel: too small
     np.testing.assert_allclose(places[0], [140.0, 100.0, 80.0], atol=4.0)
     np.testing.assert_allclose(places[1], [420.0, 220.0, 40.0], atol=4.0)
-    assert motion.moving_places(np.zeros((120, 160), bool), size).shape == (0, 3)
+    nothing = motion.blobs(np.zeros((120, 160), bool))
+    assert nothing.shape == (0, 5)
+    assert motion.moving_places(nothing, (120, 160), size).shape == (0, 3)
 
 
 def test_the_best_tile_holds_most_of_a_place() -> None:
@@ -294,10 +297,10 @@ def test_motion_all_over_the_frame_is_the_camera_moving() -> None:
         motion.thumbnail(np.ascontiguousarray(texture[:, x : x + 640])) for x in (0, 12)
     )
     mask = motion.unexplained_motion(before, after, None, size)
-    assert motion.camera_moved(mask, motion.moving_places(mask, size))
+    assert motion.camera_moved(mask, motion.blobs(mask))
     still = motion.thumbnail(_frame([(100, 100, 40)])), motion.thumbnail(_frame([(130, 100, 40)]))
     mask = motion.unexplained_motion(*still, None, size)
-    assert not motion.camera_moved(mask, motion.moving_places(mask, size))
+    assert not motion.camera_moved(mask, motion.blobs(mask))
 
     stream = PersonStream(ScheduleOptions(whole_every=3, sweep_frames=15, quiet_frames=30))
     plans = []

@@ -13,6 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from _support.scenes import h36m_people, paste
 from xnect.evaluation import match_greedy, oks
 from xnect.pipeline.movenet import MoveNetPeople
 from xnect.pipeline.proposals import ProposalOptions, covered, merge_people, tile_grid
@@ -172,27 +173,6 @@ def test_crowds_of_small_people_are_found(
     assert false <= 2  # at most 1 false person per scene
 
 
-def _paste(canvas: np.ndarray, person: np.ndarray, x: int, y: int) -> None:
-    h, w = person.shape[:2]
-    x0, x1 = max(x, 0), min(x + w, canvas.shape[1])
-    if x1 > x0:
-        canvas[y : y + h, x0:x1] = person[:, x0 - x : x1 - x]
-
-
-def _h36m_people(shared_data: Path, height: int) -> list[np.ndarray]:
-    """The first two Human3.6M people, cropped with a margin and scaled to ``height`` px."""
-    ann = json.loads((shared_data / "h36m" / "annotations.json").read_text())
-    crops = []
-    for f in ann["frames"][:2]:
-        image = cv2.imread(str(shared_data / "h36m" / f["image"]))
-        xy = np.asarray(f["joints_2d"], float)
-        lo, hi = xy.min(0) - 60, xy.max(0) + 60
-        crop = image[int(max(lo[1], 0)) : int(hi[1]), int(max(lo[0], 0)) : int(hi[0])]
-        s = height / crop.shape[0]
-        crops.append(cv2.resize(crop, (round(crop.shape[1] * s), height)))
-    return crops
-
-
 @pytest.mark.parametrize("motion", [False, True], ids=["schedule", "motion"])
 def test_a_person_who_walks_in_is_found_within_3_frames(
     estimator: Any, shared_data: Path, motion: bool
@@ -201,14 +181,14 @@ def test_a_person_who_walks_in_is_found_within_3_frames(
     per frame (30 fps: 0.3 m/s at this scale). Once fully inside the frame it is found within
     3 frames, although the whole-frame proposal runs only every 3rd frame; with the motion
     rule (the stream sees the frames) as without it."""
-    stay, walker = _h36m_people(shared_data, 300)
+    stay, walker = h36m_people(shared_data, 300)
     stream = PersonStream(ScheduleOptions(motion=motion))
     entered = found = None
     for i in range(60):
         frame = np.full((480, 640, 3), 90, np.uint8)
-        _paste(frame, stay, 400, 100)
+        paste(frame, stay, 400, 100)
         x = -walker.shape[1] + 10 * i
-        _paste(frame, walker, x, 120)
+        paste(frame, walker, x, 120)
         prior, plan = stream.next(frame if motion else None)
         (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
         stream.update(poses)
@@ -230,14 +210,14 @@ def _late_walker(
     """A 640×480 stream follows one person (300 px tall, at ``stay_x(frame)``) for 90
     frames; then a person 110 px tall, too small for the glance, walks in from the left at
     4 px a frame. (frame it is wholly inside, frame it is found)."""
-    stay = _h36m_people(shared_data, 300)[0]
-    walker = _h36m_people(shared_data, 110)[1]
+    stay = h36m_people(shared_data, 300)[0]
+    walker = h36m_people(shared_data, 110)[1]
     entered = found = None
     for i in range(200):
         frame = np.full((480, 640, 3), 90, np.uint8)
-        _paste(frame, stay, stay_x(i), 100)
+        paste(frame, stay, stay_x(i), 100)
         x = -walker.shape[1] + 4 * max(i - 90, 0)
-        _paste(frame, walker, x, 300)
+        paste(frame, walker, x, 300)
         prior, plan = stream.next(frame)
         (poses,) = estimator.estimate([frame], priors=[prior], plans=[plan])
         stream.update(poses)

@@ -435,10 +435,13 @@ class BlazePoseLandmarker:
             if s is not None:
                 shrink_arena(s, crop)
 
-    def run(self, crops: np.ndarray, affines: np.ndarray) -> LandmarkBatch:
+    def run(self, crops: np.ndarray, affines: np.ndarray, shared: bool = False) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.
 
         One ONNX call per ``chunk`` crops (none for P = 0), the batch split over the lanes.
+        shared: other work runs beside this call (the proposals): a single crop then runs on
+        one lane, not spread over the cores (two threads gain it 8 % alone, and take a core
+        from that work).
         """
         _check("crops", crops, (None, CROP_SIZE, CROP_SIZE, 3))
         _check("affines", affines, (crops.shape[0], 2, 3))
@@ -462,7 +465,9 @@ class BlazePoseLandmarker:
             ]
             return [np.concatenate([r[k] for r in runs]) for k in range(3)]
 
-        if self._pool is None or p == 1:
+        if p == 1 and shared and self.lane_session is not None:
+            outs = [call(self.lane_session, crops)]
+        elif self._pool is None or p == 1:
             outs = [call(self.session, crops)]
         else:
             lane = self.lane_session

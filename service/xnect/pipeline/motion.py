@@ -63,37 +63,41 @@ def unexplained_motion(
     return np.asarray(moving, bool)
 
 
-def moving_places(motion: np.ndarray, frame_size: tuple[int, int]) -> np.ndarray:
-    """(K, 3) places (centre x, centre y, side; frame px) of the moving blobs of a thumbnail's
-    motion mask (h, w) bool with at least ``MIN_PIXELS`` pixels (8-connected), largest first;
-    side: the blob's longer box side."""
+def blobs(motion: np.ndarray) -> np.ndarray:
+    """(B, 5) int stats (``cv2.CC_STAT_*`` order: left, top, width, height, area; thumbnail
+    px) of the 8-connected moving blobs of a thumbnail's motion mask (h, w) bool, any size."""
     if not motion.any():
-        return np.zeros((0, 3))
+        return np.zeros((0, 5), np.int64)
     count, _, stats, _ = cv2.connectedComponentsWithStats(motion.astype(np.uint8), connectivity=8)
-    blobs = stats[1:count]
-    blobs = blobs[blobs[:, cv2.CC_STAT_AREA] >= MIN_PIXELS]
-    if len(blobs) == 0:
+    return np.asarray(stats[1:count], np.int64)
+
+
+def moving_places(
+    found: np.ndarray, mask_shape: tuple[int, int], frame_size: tuple[int, int]
+) -> np.ndarray:
+    """(K, 3) places (centre x, centre y, side; frame px) of the moving blobs (``blobs``:
+    found, (B, 5), of a mask of mask_shape (h, w)) with at least ``MIN_PIXELS`` pixels,
+    largest first; side: the blob's longer box side."""
+    big = found[found[:, cv2.CC_STAT_AREA] >= MIN_PIXELS]
+    if len(big) == 0:
         return np.zeros((0, 3))
-    blobs = blobs[np.argsort(-blobs[:, cv2.CC_STAT_AREA], kind="stable")]
-    h, w = motion.shape
+    big = big[np.argsort(-big[:, cv2.CC_STAT_AREA], kind="stable")]
+    h, w = mask_shape
     sx, sy = frame_size[0] / w, frame_size[1] / h
-    x, y = blobs[:, cv2.CC_STAT_LEFT], blobs[:, cv2.CC_STAT_TOP]
-    bw, bh = blobs[:, cv2.CC_STAT_WIDTH], blobs[:, cv2.CC_STAT_HEIGHT]
+    x, y = big[:, cv2.CC_STAT_LEFT], big[:, cv2.CC_STAT_TOP]
+    bw, bh = big[:, cv2.CC_STAT_WIDTH], big[:, cv2.CC_STAT_HEIGHT]
     centre_x, centre_y = (x + bw / 2) * sx, (y + bh / 2) * sy
     side = np.maximum(bw * sx, bh * sy)
     return np.stack([centre_x, centre_y, side], axis=1).astype(np.float64)
 
 
-def camera_moved(motion: np.ndarray, places: np.ndarray) -> bool:
-    """Whether a motion mask (h, w) bool and its places (K, 3) look like a camera that moves
-    (motion all over the frame) rather than people who do (``CAMERA_SHARE``,
-    ``CAMERA_BLOBS`` with one of ``CAMERA_BLOB_PIXELS``)."""
-    if len(places) >= CAMERA_BLOBS:
-        count, _, stats, _ = cv2.connectedComponentsWithStats(
-            motion.astype(np.uint8), connectivity=8
-        )
-        if count > 1 and stats[1:count, cv2.CC_STAT_AREA].max() >= CAMERA_BLOB_PIXELS:
-            return True
+def camera_moved(motion: np.ndarray, found: np.ndarray) -> bool:
+    """Whether a motion mask (h, w) bool and its blobs (``blobs``, (B, 5)) look like a camera
+    that moves (motion all over the frame) rather than people who do (``CAMERA_SHARE``, or
+    ``CAMERA_BLOBS`` places with one of ``CAMERA_BLOB_PIXELS``)."""
+    area = found[:, cv2.CC_STAT_AREA]
+    if (area >= MIN_PIXELS).sum() >= CAMERA_BLOBS and area.max() >= CAMERA_BLOB_PIXELS:
+        return True
     h, w = motion.shape
     ys = np.linspace(0, h, CAMERA_CELLS + 1).astype(np.int64)
     xs = np.linspace(0, w, CAMERA_CELLS + 1).astype(np.int64)

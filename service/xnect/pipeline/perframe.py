@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
@@ -42,7 +42,13 @@ from xnect.pipeline.blazepose import (
     rois_from_landmarks,
 )
 from xnect.pipeline.movenet import MoveNetPeople
-from xnect.pipeline.proposals import SEEN, PersonProposer, ProposalOptions, keypoint_boxes
+from xnect.pipeline.proposals import (
+    SEEN,
+    PersonProposer,
+    ProposalOptions,
+    keypoint_boxes,
+    merge_people,
+)
 from xnect.pipeline.schedule import FULL, ProposalPlan
 from xnect.pipeline.types import FramePoses, StageClock, StageTimings
 from xnect.skeleton import COCO_INDEX
@@ -139,6 +145,8 @@ class DefaultEstimator:
         self.landmarker = landmarker
         self.options = options
         self._proposals = ThreadPoolExecutor(1, "proposals")
+        self._apart = ThreadPoolExecutor(1, "proposals-apart")  # ProposalPlan.later's looks
+        self._last_apart: Future[MoveNetPeople] | None = None
 
     def estimate(
         self,
@@ -168,9 +176,12 @@ class DefaultEstimator:
             raise ValueError(f"priors: expected {len(frames)} entries, got {len(priors)}")
         if plans is not None and len(plans) != len(frames):
             raise ValueError(f"plans: expected {len(frames)} entries, got {len(plans)}")
-        plans_ = list(plans or [FULL] * len(frames))
         priors_ = list(priors or [None] * len(frames))
         t = StageClock(timings)
+        # The looks joining this frame (started frames before), then this frame's looks apart.
+        given = list(plans or [FULL] * len(frames))
+        joins = [p.later if p.join else None for p in given]
+        plans_ = [self._start_apart(*args) for args in zip(frames, given, priors_, strict=True)]
         # Most tracked frames look for nobody: then there is nothing to hand to the thread.
         looks = any(plan.looks for plan in plans_)
         proposed = self._proposals.submit(self._propose, frames, plans_, priors_) if looks else None
@@ -179,13 +190,18 @@ class DefaultEstimator:
             _as_rois((np.zeros((0, 4)) if p is None else np.asarray(p))[: self.options.max_people])
             for p in priors_
         ]
-        known_batch = self._landmarks(frames, known)
+        apart = self._last_apart is not None and not self._last_apart.done()
+        known_batch = self._landmarks(frames, known, shared=proposed is not None or apart)
         t.lap("stage2_landmarks")
         if proposed is None:
             people, detect_ms = [MoveNetPeople.empty() for _ in frames], 0.0
         else:
             people, detect_ms = proposed.result()
         t.lap("stage1_wait")
+        found = [None if later is None else later.take() for later in joins]
+        same = self.proposer.options.same
+        people = [p if extra is None else merge_people([p, extra], same)
+                  for p, extra in zip(people, found, strict=True)]  # fmt: skip
         if timings is not None:
             timings.add("stage1_detect", detect_ms)
         rois, scores, fresh = [], [], []
@@ -197,7 +213,7 @@ class DefaultEstimator:
             q = len(known[i])
             fresh.append(_as_rois(_stack(r)[q:]))
         t.lap("crops")
-        fresh_batch = self._landmarks(frames, fresh)
+        fresh_batch = self._landmarks(frames, fresh, shared=apart)
         t.lap("stage2_landmarks")
         counts = [len(r) for r in rois]
         if sum(counts) == 0:
@@ -259,15 +275,29 @@ class DefaultEstimator:
         ]
         return people, (time.perf_counter() - t0) * 1e3
 
-    def _landmarks(self, frames: Sequence[np.ndarray], rois: Sequence[Rois]) -> LandmarkBatch:
-        """BlazePose on the given regions of every frame, in one batch (frame by frame)."""
+    def _start_apart(
+        self, frame: np.ndarray, plan: ProposalPlan, prior: np.ndarray | None
+    ) -> ProposalPlan:
+        """Start the plan's passes that run apart (``ProposalPlan.split``) on their thread,
+        over a copy of the frame; the passes this frame waits for."""
+        now, apart = plan.split()
+        if apart is not None and plan.later is not None:
+            self._last_apart = self._apart.submit(self.proposer.propose, frame.copy(), apart, prior)
+            plan.later.start(self._last_apart)
+        return now
+
+    def _landmarks(
+        self, frames: Sequence[np.ndarray], rois: Sequence[Rois], shared: bool = False
+    ) -> LandmarkBatch:
+        """BlazePose on the given regions of every frame, in one batch (frame by frame);
+        shared: proposals run beside it (``BlazePoseLandmarker.run``)."""
         crops = [crop_rois(f, r) for f, r in zip(frames, rois, strict=True) if len(r)]
         if not crops:
             return self.landmarker.run(
                 np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.float32), np.zeros((0, 2, 3))
             )
         return self.landmarker.run(
-            np.concatenate([c[0] for c in crops]), np.concatenate([c[1] for c in crops])
+            np.concatenate([c[0] for c in crops]), np.concatenate([c[1] for c in crops]), shared
         )
 
 

@@ -5,8 +5,10 @@ Kept apart from the models (no ONNX Runtime here) so the worker's session state 
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -15,8 +17,27 @@ from xnect.pipeline import motion
 from xnect.pipeline.types import FramePoses
 
 if TYPE_CHECKING:
+    from xnect.pipeline.movenet import MoveNetPeople
     from xnect.pipeline.types import PoseEstimator, StageTimings
     from xnect.settings import Settings
+
+
+class Later:
+    """A stream's looks that run apart from its frames (the sweep's tiles): the estimator
+    starts one on a thread of its own and goes on with the frame; a later frame of the stream
+    (``ProposalPlan.join``) waits for it, if it has not finished, and adds its people. Looks
+    are taken in the order they started (a frame may start one before it takes another)."""
+
+    def __init__(self) -> None:
+        self._looks: deque[Future[MoveNetPeople]] = deque()
+
+    def start(self, look: Future[MoveNetPeople]) -> None:
+        self._looks.append(look)
+
+    def take(self) -> MoveNetPeople | None:
+        """The people of the oldest look not taken, once it has finished (its error, if it
+        failed); None when there is none."""
+        return self._looks.popleft().result() if self._looks else None
 
 
 @dataclass(frozen=True)
@@ -39,6 +60,8 @@ class ProposalPlan:
     sweep_frames: int = 0
     focus: tuple[tuple[float, float, float], ...] = ()
     moved: tuple[tuple[float, float, float], ...] = ()
+    later: Later | None = field(default=None, compare=False, repr=False)
+    join: bool = False
 
     def __post_init__(self) -> None:
         if self.sweep is not None and (self.sweep < 0 or self.sweep_frames < 0):
@@ -51,6 +74,14 @@ class ProposalPlan:
         """Whether the plan runs any pass at all."""
         return (self.whole or self.sweep is None or self.sweep_frames > 0 or bool(self.focus)
                 or bool(self.moved))  # fmt: skip
+
+    def split(self) -> tuple[ProposalPlan, ProposalPlan | None]:
+        """The passes the frame waits for, and those that run apart (the sweep's own tile,
+        when the plan has ``later``; else None)."""
+        if self.later is None or self.sweep is None or not self.sweep_frames:
+            return self, None
+        apart = ProposalPlan(whole=False, sweep=self.sweep, sweep_frames=self.sweep_frames)
+        return replace(self, sweep_frames=0), apart
 
     def tiles(self, count: int) -> range:
         """Indices of the tiles this plan runs out of ``count``."""
@@ -104,6 +135,13 @@ class ScheduleOptions:
       moves, the glance and the sweep steps run only once every ``quiet_frames`` frames (0:
       always). While the camera moves (motion all over the frame), the frame says nothing
       and the schedule runs as without it.
+    - ``apart``: the sweep's own tile runs apart from the frame (``Later``): the frame goes on
+      with its landmarks, and the people the tile finds join the frame ``APART_FRAMES``
+      later, which waits for the tile if it has not finished (so the result does not
+      depend on the threads' timing); steps go on meanwhile. A tile took the
+      whole frame's time on a CPU (one person: 13 ms a frame, 31 with a tile). The glance,
+      the looks where someone was lost or where the frame moves, and a stream's first
+      frame stay in their frame: people walking in are found there.
 
     every_frame: run every pass on every frame (per-frame use: ``--no-track``, sessions
     without Stage III); the previous frame's regions are still followed. motion: use the
@@ -117,16 +155,18 @@ class ScheduleOptions:
     search_frames: int = 15
     quiet_frames: int = 30
     motion: bool = True
+    apart: bool = True
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ScheduleOptions:
         """The worker's schedule (``XNECT_PROPOSAL_WHOLE_EVERY``, ``_SWEEP_FRAMES``,
-        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``, ``_QUIET_FRAMES``, ``_MOTION``)."""
+        ``_SWEEP_MAX_FRAMES``, ``_SEARCH_FRAMES``, ``_QUIET_FRAMES``, ``_MOTION``,
+        ``_APART``)."""
         return cls(settings.proposal_whole_every, settings.proposal_sweep_frames,
                    sweep_max_frames=settings.proposal_sweep_max_frames,
                    search_frames=settings.proposal_search_frames,
                    quiet_frames=settings.proposal_quiet_frames,
-                   motion=settings.proposal_motion)  # fmt: skip
+                   motion=settings.proposal_motion, apart=settings.proposal_apart)  # fmt: skip
 
     def __post_init__(self) -> None:
         if self.whole_every < 1:
@@ -175,6 +215,11 @@ class PersonStream:
         # moving places that showed nobody: (cx, cy, side) px, and the frame they rest until
         self._resting = np.zeros((0, 4))
         self._places_in_row = 0  # sweep steps in a row that a moving place took
+        # the sweep's looks apart from the frames (a new one: a look of the frames before is
+        # not this stream's any more); a step due while one runs waits for it
+        o = self.options
+        self.later = Later() if self.follow and o.apart and not o.every_frame else None
+        self._joins: deque[int] = deque()  # the frames the looks apart join, in order
 
     def next(self, frame: np.ndarray | None = None) -> tuple[np.ndarray | None, ProposalPlan]:
         """This frame's prior regions ((Q, 4) or None) and proposal plan. frame: the frame
@@ -182,7 +227,9 @@ class PersonStream:
         every glance and sweep step runs on its schedule."""
         o, i = self.options, self.frame
         self.frame += 1
-        moved = self._moved(frame)
+        # the motion only changes frames on which a glance or a sweep step is due
+        due = i % o.whole_every == 0 or (o.sweep_frames > 0 and i % self.backoff == 0)
+        moved = self._moved(frame, due and i > 0)
         if not self.follow or i == 0 or o.every_frame:
             return (self.regions if self.follow else None), FULL
         search = self.regions is None or len(self.regions) == 0 or self.lost
@@ -190,6 +237,9 @@ class PersonStream:
                  and len(self.searches) == 0 and i - self._looked < o.quiet_frames
                  and stayed(self.regions, self.history))  # fmt: skip
         whole = search or (i % o.whole_every == 0 and not quiet)
+        join = bool(self._joins) and self._joins[0] <= i
+        if join:
+            self._joins.popleft()
         sweep = o.sweep_frames > 0 and i % self.backoff == 0 and not quiet
         # where something moves, the sweep's step looks there instead of at its own tile,
         # but never for more than STARVED_STEPS steps in a row: then both run
@@ -203,7 +253,10 @@ class PersonStream:
             whole=whole, glance=whole and not search, sweep=self._sweep_step,
             sweep_frames=o.sweep_frames if own else 0,
             focus=self.lost_at + (self._search_places() if whole else ()), moved=place,
+            later=self.later, join=join,
         )  # fmt: skip
+        if own and self.later is not None:
+            self._joins.append(i + APART_FRAMES)
         if own:
             self._sweep_step += 1
             if self._sweep_step % o.sweep_frames == 0:  # a sweep's worth of steps
@@ -244,22 +297,29 @@ class PersonStream:
         if self.follow and prior is not None:
             self.history = [np.asarray(prior), *self.history][:HISTORY]
 
-    def _moved(self, frame: np.ndarray | None) -> np.ndarray | None:
+    def _moved(self, frame: np.ndarray | None, needed: bool = True) -> np.ndarray | None:
         """(K, 3) places where this frame moved outside the followed regions (largest
         first), the frame's thumbnail kept for the next; None where the frame is not used:
-        without a frame or ``motion``, for per-frame use, or where the camera moved
-        (``motion.camera_moved``: the frame says nothing then)."""
+        without a frame or ``motion``, for per-frame use, where the camera moved
+        (``motion.camera_moved``: the frame says nothing then), or where the plan has no use
+        for it (not ``needed``: only the thumbnail is kept; 0.3-1.3 ms a frame saved)."""
         o = self.options
         if frame is None or not self.follow or o.every_frame or not o.motion:
             return None
         thumb = motion.thumbnail(frame)
         previous, self._thumb = self._thumb, thumb
+        if not needed:
+            return None
         if previous is None:
             return np.zeros((0, 3))
         size = (frame.shape[1], frame.shape[0])
         mask = motion.unexplained_motion(previous, thumb, self.regions, size)
-        places = motion.moving_places(mask, size)
-        return None if motion.camera_moved(mask, places) else places
+        found = motion.blobs(mask)
+        return (
+            None
+            if motion.camera_moved(mask, found)
+            else motion.moving_places(found, mask.shape, size)
+        )
 
     def _place_to_look(
         self, moved: np.ndarray | None, i: int
@@ -307,6 +367,9 @@ class PersonStream:
 # sweep steps in a row a moving place may take before the sweep's own tile runs beside it
 # (something that keeps moving where nobody is, a screen, would otherwise stop the sweep)
 STARVED_STEPS = 3
+# frames after its own a look apart joins the stream: a 256 px tile takes about two
+# frames' landmarks of one person on a CPU (16-20 ms against 7-10 ms a frame)
+APART_FRAMES = 2
 MOTION_REST = 8  # frames a moving place that was looked at waits before another look
 REST_STEPS = 2  # ... or this many sweep steps, if longer (once the sweep has backed off)
 MOTION_REST_SIDE = 192.0  # px: a place within half of this of a resting one's centre rests too
