@@ -161,7 +161,11 @@ class DefaultEstimator:
         stream. Those regions are landmarked too, so a person the proposals miss in this
         frame (or that this frame's plan does not look for) stays found while BlazePose still
         sees a person there; proposals that coincide with a prior region are merged into it.
-        plans: per frame, which proposal passes run (default: all, as for a photo).
+        plans: per frame, which proposal passes run (default: all, as for a photo). A plan
+        with ``later`` starts its sweep tile on the thread for looks apart and goes on
+        (``ProposalPlan.split``); one with ``join`` adds the people of the stream's oldest
+        look apart, started frames before, waiting for it if it still runs (they are
+        merged with this frame's proposals, at the places the look saw them).
 
         timings: "stage1_detect" is the proposal stage's own time (it runs beside the
         landmarks of the known people), "stage1_wait" what the landmarks then still waited
