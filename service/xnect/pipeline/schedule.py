@@ -216,7 +216,7 @@ class PersonStream:
         self._resting = np.zeros((0, 4))
         self._places_in_row = 0  # sweep steps in a row that a moving place took
         # the sweep's looks apart from the frames (a new one: a look of the frames before is
-        # not this stream's any more); a step due while one runs waits for it
+        # not this stream's any more); each joins APART_FRAMES after its step, steps go on
         o = self.options
         self.later = Later() if self.follow and o.apart and not o.every_frame else None
         self._joins: deque[int] = deque()  # the frames the looks apart join, in order
