@@ -140,9 +140,9 @@ class ClipStore:
     """SQLite job table plus the clip folders. Thread-safe (one connection, one lock).
 
     A failure that cannot be written (the disk is full: SQLite cannot grow its log) is kept
-    in memory, shown by ``get`` and ``list``, and written by the next ``flush`` that can
-    (the clip runner calls it between jobs); before, such a job stayed ``running`` until
-    the worker restarted."""
+    in memory, shown by ``get``, ``list`` and ``counts``, and written by the next ``flush``
+    that can (the clip runner calls it between jobs); before, such a job stayed ``running``
+    until the worker restarted."""
 
     def __init__(self, data_dir: Path) -> None:
         self.root = data_dir / "clips"
@@ -235,9 +235,15 @@ class ClipStore:
         return ClipRow(**row)
 
     def counts(self) -> dict[str, int]:
+        """Jobs by state; a failure kept in memory counts as failed (as ``get`` shows it)."""
         with self._lock:
             rows = self._db.execute("SELECT state, COUNT(*) AS n FROM clips GROUP BY state")
             got = {r["state"]: int(r["n"]) for r in rows.fetchall()}
+            ids = tuple(self._unwritten)
+            marks = ",".join("?" * len(ids))
+            for r in self._db.execute(f"SELECT state FROM clips WHERE id IN ({marks})", ids):
+                got[r["state"]] -= 1
+                got["failed"] = got.get("failed", 0) + 1
         return {s: got.get(s, 0) for s in ("queued", "running", "done", "failed")}
 
     def next_queued(self) -> ClipRow | None:
