@@ -23,6 +23,7 @@ from xnect.pipeline.blazepose import (
     decode_landmarks,
     invert_affines,
     landmarks_to_skeleton,
+    lane_jobs,
     roi_affines,
     rois_from_keypoints,
     rois_from_landmarks,
@@ -414,6 +415,24 @@ def test_two_lanes_give_the_one_call_landmarks(
     np.testing.assert_array_equal(back.visibility, one.visibility[[2, 0, 1]])
     with pytest.raises(ValueError, match="lanes"):
         BlazePoseLandmarker(landmarker.session, lanes=2)
+
+
+def test_lane_jobs_cover_the_batch_in_order_largest_first_and_end_one_crop_a_call() -> None:
+    """The calls cover crops 0..p-1 once, in order; none is larger than the chunk; sizes never
+    grow; the last ``lanes`` calls take one crop each (a lane slowed by other work then
+    leaves the others less to wait for)."""
+    assert [(j.start, j.stop) for j in lane_jobs(6, 2, 2)] == [(0, 2), (2, 4), (4, 5), (5, 6)]
+    assert lane_jobs(0, 2, 2) == [] and lane_jobs(1, 2, 2) == [slice(0, 1)]
+    for p in range(0, 30):
+        for lanes, chunk in ((2, 2), (3, 2), (2, 3), (1, 16), (4, 1)):
+            jobs = lane_jobs(p, lanes, chunk)
+            sizes = [j.stop - j.start for j in jobs]
+            assert [i for j in jobs for i in range(j.start, j.stop)] == list(range(p))
+            assert all(1 <= n <= chunk for n in sizes)
+            assert sizes == sorted(sizes, reverse=True)
+            assert sizes[-min(p, lanes) :] == [1] * min(p, lanes) if p else sizes == []
+    with pytest.raises(ValueError, match="lanes"):
+        lane_jobs(4, 0, 2)
 
 
 def test_rotated_frame_gives_rotated_landmarks_and_world(

@@ -400,9 +400,10 @@ class BlazePoseLandmarker:
         runtime's memory arena keeps the peak of the largest batch it ever ran, so an
         unbounded batch (8 frames of a crowd) would hold hundreds of MB for good.
 
-        lanes, lane_session: a batch of two or more crops is split into ``lanes`` parts run
-        at the same time on ``lane_session`` (the same model with one intra-op thread per
-        lane; ONNX Runtime runs one session from several threads). On a CPU this beats one
+        lanes, lane_session: a batch of two or more crops is cut into calls
+        (``lane_jobs``) that ``lanes`` threads take in turn and run at the same time on
+        ``lane_session`` (the same model with one intra-op thread per lane; ONNX Runtime
+        runs one session from several threads). On a CPU this beats one
         call spread over the cores: BlazePose's small convolutions parallelise poorly inside
         a call (2 cores: 2 crops 11 → 8 ms, 6 crops 29 → 25 ms). A single crop runs on
         ``session``."""
@@ -438,7 +439,8 @@ class BlazePoseLandmarker:
     def run(self, crops: np.ndarray, affines: np.ndarray, shared: bool = False) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.
 
-        One ONNX call per ``chunk`` crops (none for P = 0), the batch split over the lanes.
+        One ONNX call per ``chunk`` crops (none for P = 0); with lanes, each lane takes the
+        next call when it is free (``lane_jobs``).
         shared: other work runs beside this call (the proposals): a single crop then runs on
         one lane, not spread over the cores (two threads gain it 8 % alone, and take a core
         from that work).
@@ -472,10 +474,23 @@ class BlazePoseLandmarker:
         else:
             lane = self.lane_session
             assert lane is not None
-            parts = np.array_split(crops, min(self.lanes, p))
-            outs = list(self._pool.map(lambda part: call(lane, part), parts))
+            jobs = lane_jobs(p, self.lanes, self.chunk)
+            outs = list(self._pool.map(lambda job: call(lane, crops[job]), jobs))
         ld, flag, world = (np.concatenate([o[k] for o in outs]) for k in range(3))
         return decode_landmarks(ld, world, flag, affines)
+
+
+def lane_jobs(p: int, lanes: int, chunk: int) -> list[slice]:
+    """The calls a batch of p crops is cut into for lanes that each take the next call when
+    free: ``chunk`` crops a call, largest first, and the last ``lanes`` crops one a call, so
+    the lanes end together even when one of them was slowed (the proposals, Stage III and
+    the crops share its core). 6 crops, 2 lanes, chunk 2: [2, 2, 1, 1]."""
+    if p < 0 or lanes < 1 or chunk < 1:
+        raise ValueError(f"lane_jobs: expected p ≥ 0, lanes ≥ 1, chunk ≥ 1; got {p, lanes, chunk}")
+    bulk = max(p - lanes, 0)
+    return [slice(s, min(s + chunk, bulk)) for s in range(0, bulk, chunk)] + [
+        slice(i, i + 1) for i in range(bulk, p)
+    ]
 
 
 def _skeleton_map() -> np.ndarray:
