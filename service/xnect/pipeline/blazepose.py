@@ -403,10 +403,9 @@ class BlazePoseLandmarker:
         lanes, lane_session: a batch of two or more crops is cut into calls
         (``lane_jobs``) that ``lanes`` threads take in turn and run at the same time on
         ``lane_session`` (the same model with one intra-op thread per lane; ONNX Runtime
-        runs one session from several threads). On a CPU this beats one
-        call spread over the cores: BlazePose's small convolutions parallelise poorly inside
-        a call (2 cores: 2 crops 11 → 8 ms, 6 crops 29 → 25 ms). A single crop runs on
-        ``session``."""
+        runs one session from several threads). On a CPU this beats one call spread over
+        the cores: BlazePose's small convolutions parallelise poorly inside a call (2 cores:
+        2 crops 11 → 8 ms, 6 crops 29 → 25 ms). A single crop runs on ``session``."""
         if chunk < 1:
             raise ValueError(f"chunk: expected ≥ 1, got {chunk}")
         if lanes < 1 or (lanes > 1 and lane_session is None):

@@ -239,11 +239,12 @@ class ClipStore:
         with self._lock:
             rows = self._db.execute("SELECT state, COUNT(*) AS n FROM clips GROUP BY state")
             got = {r["state"]: int(r["n"]) for r in rows.fetchall()}
-            ids = tuple(self._unwritten)
-            marks = ",".join("?" * len(ids))
-            for r in self._db.execute(f"SELECT state FROM clips WHERE id IN ({marks})", ids):
-                got[r["state"]] -= 1
-                got["failed"] = got.get("failed", 0) + 1
+            if self._unwritten:  # almost never: only after a disk filled up
+                ids = tuple(self._unwritten)
+                marks = ",".join("?" * len(ids))
+                for r in self._db.execute(f"SELECT state FROM clips WHERE id IN ({marks})", ids):
+                    got[r["state"]] -= 1
+                    got["failed"] = got.get("failed", 0) + 1
         return {s: got.get(s, 0) for s in ("queued", "running", "done", "failed")}
 
     def next_queued(self) -> ClipRow | None:
