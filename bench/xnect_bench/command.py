@@ -37,7 +37,7 @@ def add_command(sub: Any) -> None:
         default=None,
         help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
     )
-    p.add_argument("--precision", choices=["fp32", "fp16"], default=None)
+    p.add_argument("--precision", choices=["auto", "fp32", "fp16", "bf16"], default=None)
     p.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     p.add_argument("--landmarks", choices=["lite", "full", "heavy"], default=None)
     p.add_argument("--models", default=None, help="native model folder (backbone, native_people)")

@@ -251,6 +251,13 @@ def peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
+def _precision(estimator: Any) -> str | None:
+    """The precision the estimator resolved to (``load_default_estimator``): fp32, fp16 or
+    bf16 (the followed people's landmarks in mixed precision)."""
+    options = getattr(estimator, "options", None)
+    return getattr(options, "precision", None)
+
+
 def _providers_in_use(estimator: Any) -> list[str]:
     try:
         return list(estimator.landmarker.session.get_providers())
@@ -608,6 +615,7 @@ def bench_mediapipe(args: argparse.Namespace, estimator: Any = None) -> dict[str
             "first_pass": ours_a,
             "second_pass": ours_b,
             "providers": _providers_in_use(estimator),
+            "precision": _precision(estimator),
         },
         "mediapipe": theirs,
         "mediapipe_kept_the_person": same_work,
@@ -671,7 +679,12 @@ def bench_crowd(args: argparse.Namespace, estimator: Any = None) -> dict[str, An
             "tracked_people_mean": tracked["people_mean"],
             "tracked_frames_with_everyone": tracked["frames_with_everyone"],
         })  # fmt: skip
-    return {"benchmark": "crowd", "levels": rows, "peak_rss_mb": peak_rss_mb()}
+    return {
+        "benchmark": "crowd",
+        "precision": _precision(estimator),
+        "levels": rows,
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
 
 # --- sessions through the real server --------------------------------------------------------

@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
     )
-    p.add_argument("--precision", choices=["fp32", "fp16"], default=None)
+    p.add_argument("--precision", choices=["auto", "fp32", "fp16", "bf16"], default=None)
     p.add_argument(
         "--landmarks",
         choices=["lite", "full", "heavy"],

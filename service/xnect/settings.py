@@ -60,7 +60,12 @@ class Settings(BaseSettings):
         description="ONNX Runtime execution providers in order, e.g. trt,cuda,cpu (the gpu "
         "extra); unavailable ones fall back to the CPU with a warning",
     )
-    precision: str = Field("fp32", pattern="^(fp32|fp16)$", description="model precision")
+    precision: str = Field(
+        "auto",
+        pattern="^(auto|fp32|fp16|bf16)$",
+        description="model precision: auto (bf16 BlazePose where the CPU computes bfloat16 "
+        "natively, else fp32), fp32, fp16 (GPU), bf16 (CPU)",
+    )
     cache_dir: Path | None = Field(None, description="model cache (default: the XDG cache)")
     data_dir: Path = Field(
         default_factory=lambda: Path(platformdirs.user_data_dir("xnect")) / "worker",

@@ -5,12 +5,16 @@ The one place where the runtime reaches into ``xnect_models`` (model build and c
 
 from __future__ import annotations
 
+import os
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from xnect.pipeline.types import PoseEstimator
 
 if TYPE_CHECKING:
+    import onnxruntime as ort
+
     from xnect.pipeline.perframe import DefaultEstimator, EstimatorOptions
 
 
@@ -23,13 +27,14 @@ def load_estimator(
     cache_dir: Path | str | None = None,
     threads: int = 0,
     providers: str | None = None,
-    precision: str = "fp32",
+    precision: str = "auto",
     landmarks: str = "full",
 ) -> PoseEstimator:
     """``"default"``: person proposals + BlazePose (built into the cache on first use); a
     folder written by ``xnect train distill``: the paper's own networks (XNect native).
     providers: e.g. ``"trt,cuda,cpu"`` (`xnect.pipeline.accel.parse_providers`); precision:
-    ``fp32`` or ``fp16``; landmarks: the BlazePose variant (default models only)."""
+    ``auto``, ``fp32``, ``fp16`` or ``bf16`` (``EstimatorOptions.precision``); landmarks:
+    the BlazePose variant (default models only)."""
     if models == "default":
         from xnect.pipeline.accel import parse_providers
         from xnect.pipeline.perframe import EstimatorOptions
@@ -52,14 +57,35 @@ def load_estimator(
     return load_native_estimator(path, NativeOptions(threads=threads))
 
 
+def resolve_precision(options: EstimatorOptions) -> str:
+    """The precision ``options.precision`` comes to here: ``auto`` is bf16 where every
+    provider is the CPU and the CPU computes bfloat16 natively (``mixed.native_bf16``), else
+    fp32. Raises ModelsError for bf16 where that does not hold."""
+    from xnect.pipeline.accel import CPU
+    from xnect.pipeline.mixed import native_bf16
+
+    if options.precision not in ("auto", "bf16"):
+        return options.precision
+    usable = set(options.providers) == {CPU} and native_bf16()
+    if options.precision == "bf16" and not usable:
+        raise ModelsError(
+            "precision bf16: expected the CPU provider alone, a CPU with bfloat16 instructions "
+            "(AVX512_BF16 or AMX) and OpenVINO installed; use fp32 or auto"
+        )
+    return "bf16" if usable else "fp32"
+
+
 def load_default_estimator(
     cache_dir: Path | str | None = None, options: EstimatorOptions | None = None
 ) -> DefaultEstimator:
-    """Build the models on first use (fetch/convert/verify/cache), then load them."""
+    """Build the models on first use (fetch/convert/verify/cache), then load them. The
+    options' precision is resolved (``resolve_precision``): the estimator's options say
+    what runs."""
     from xnect_models.build import ensure_models
 
     from xnect.pipeline.accel import on_device
     from xnect.pipeline.blazepose import BlazePoseLandmarker
+    from xnect.pipeline.mixed import MixedSession
     from xnect.pipeline.movenet import MoveNetMultiPose
     from xnect.pipeline.perframe import (
         DefaultEstimator,
@@ -77,6 +103,7 @@ def load_default_estimator(
 
         paths = {name: ensure_fp16(path) for name, path in paths.items()}
     path = paths[f"blazepose_{opts.landmarks}"]
+    opts = replace(opts, precision=resolve_precision(opts))
     landmarks = make_session(path, opts, fixed_shapes=True)  # ≤ 16 crops a call: few shapes
     lanes, per_lane = landmark_lanes(opts, landmarks)
     lane = make_session(path, opts, fixed_shapes=True, threads=per_lane) if lanes > 1 else None
@@ -87,5 +114,23 @@ def load_default_estimator(
         BlazePoseLandmarker.DEVICE_CHUNK if on_device(landmarks) else BlazePoseLandmarker.CPU_CHUNK
     )
     landmarker = BlazePoseLandmarker(landmarks, chunk=chunk, lane_session=lane, lanes=lanes)
+    follower = None
+    if opts.precision == "bf16":  # the followed people: the backbone in bf16, the heads in fp32
+        from xnect_models.heads import ensure_split
+
+        backbone, heads = ensure_split(path)
+        cores = opts.threads or os.cpu_count() or 1
+        mixed = MixedSession(backbone, heads, threads=cores)
+        mixed_lane = (
+            MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes)
+            if lanes > 1
+            else None
+        )
+        follower = BlazePoseLandmarker(
+            cast("ort.InferenceSession", mixed),
+            chunk=chunk,
+            lane_session=cast("ort.InferenceSession | None", mixed_lane),
+            lanes=lanes,
+        )
     proposer = PersonProposer(detector, opts.proposals, lanes=lanes)
-    return DefaultEstimator(proposer, landmarker, opts)
+    return DefaultEstimator(proposer, landmarker, opts, follower=follower)

@@ -86,7 +86,10 @@ class EstimatorOptions:
     same_pose: float = 0.5
     threads: int = 0
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
-    precision: str = "fp32"  # or "fp16": models converted to float16 (I/O stays float32)
+    # "fp16": models converted to float16 (I/O stays float32), for GPUs; "bf16": on a CPU,
+    # BlazePose's backbone in bfloat16 (``mixed``); "auto": bf16 where the CPU computes it
+    # natively and the providers are the CPU, else fp32
+    precision: str = "auto"
     landmark_lanes: int = 0
 
     def __post_init__(self) -> None:
@@ -140,9 +143,17 @@ class DefaultEstimator:
         proposer: PersonProposer,
         landmarker: BlazePoseLandmarker,
         options: EstimatorOptions = EstimatorOptions(),
+        follower: BlazePoseLandmarker | None = None,
     ) -> None:
+        """follower: the landmarker of the people followed into a frame from their previous
+        regions (default: ``landmarker``, which landmarks everyone the proposals add). With
+        precision bf16 it is the mixed-precision one (``mixed``): BlazePose's person flag
+        decides whether a new proposal is a person at all, and in bf16 it moves by up to
+        0.13 (a half-seen walker at the frame's edge 0.58 → 0.47, under the 0.5 a new person
+        needs), so new people stay in fp32; a followed person only needs 0.3."""
         self.proposer = proposer
         self.landmarker = landmarker
+        self.follower = follower or landmarker
         self.options = options
         self._proposals = ThreadPoolExecutor(1, "proposals")
         self._apart = ThreadPoolExecutor(1, "proposals-apart")  # ProposalPlan.later's looks
@@ -195,7 +206,9 @@ class DefaultEstimator:
             for p in priors_
         ]
         apart = self._last_apart is not None and not self._last_apart.done()
-        known_batch = self._landmarks(frames, known, shared=proposed is not None or apart)
+        known_batch = self._landmarks(
+            frames, known, shared=proposed is not None or apart, landmarker=self.follower
+        )
         t.lap("stage2_landmarks")
         if proposed is None:
             people, detect_ms = [MoveNetPeople.empty() for _ in frames], 0.0
@@ -264,6 +277,8 @@ class DefaultEstimator:
         """Hand the models' unused runtime memory back (the worker calls it when idle)."""
         self.proposer.detector.release_memory()
         self.landmarker.release_memory()
+        if self.follower is not self.landmarker:
+            self.follower.release_memory()
 
     def _propose(
         self,
@@ -291,16 +306,20 @@ class DefaultEstimator:
         return now
 
     def _landmarks(
-        self, frames: Sequence[np.ndarray], rois: Sequence[Rois], shared: bool = False
+        self,
+        frames: Sequence[np.ndarray],
+        rois: Sequence[Rois],
+        shared: bool = False,
+        landmarker: BlazePoseLandmarker | None = None,
     ) -> LandmarkBatch:
-        """BlazePose on the given regions of every frame, in one batch (frame by frame);
-        shared: proposals run beside it (``BlazePoseLandmarker.run``)."""
+        """BlazePose on the given regions of every frame, in one batch (frame by frame), on
+        ``landmarker`` (default: the new people's); shared: proposals run beside it
+        (``BlazePoseLandmarker.run``)."""
+        run = (landmarker or self.landmarker).run
         crops = [crop_rois(f, r) for f, r in zip(frames, rois, strict=True) if len(r)]
         if not crops:
-            return self.landmarker.run(
-                np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.float32), np.zeros((0, 2, 3))
-            )
-        return self.landmarker.run(
+            return run(np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.float32), np.zeros((0, 2, 3)))
+        return run(
             np.concatenate([c[0] for c in crops]), np.concatenate([c[1] for c in crops]), shared
         )
 
