@@ -1,10 +1,10 @@
 """BlazePose cut in two at its heads, for mixed precision on a CPU (``xnect.pipeline.mixed``).
 
-`ensure_split(path)` writes ``<stem>_backbone.onnx`` (the model's input → the tensors its heads
-start from) and ``<stem>_heads.onnx`` (those tensors → the model's outputs) beside the verified
-fp32 model (once; redone when the fp32 file is newer). Both are the model's own nodes and
-weights: run one after the other in fp32 they give the model's outputs exactly
-(tests/models/test_heads.py).
+`ensure_split(path)` writes ``<stem>_backbone<convs>.onnx`` (the model's input → the tensors
+its heads start from) and ``<stem>_heads<convs>.onnx`` (those tensors → the model's outputs)
+beside the verified fp32 model (once; redone when the fp32 file is newer). Both are the
+model's own nodes and weights: run one after the other in fp32 they give the model's outputs
+exactly (tests/pipeline/test_mixed.py).
 
 The cut lies before the ``HEAD_CONVS``-th last convolution (BlazePose full: its last 26
 nodes, the three heads' final convolutions, on two 288 × 2 × 2 feature maps). Rounding only
@@ -23,11 +23,12 @@ from xnect_models.cache import atomic_path
 HEAD_CONVS = 8
 
 
-def split_paths(path: Path) -> tuple[Path, Path]:
-    """Where the backbone and the heads of ``path`` live."""
+def split_paths(path: Path, convs: int = HEAD_CONVS) -> tuple[Path, Path]:
+    """Where the backbone and the heads of ``path`` cut before its ``convs``-th last
+    convolution live (named by the cut: a file from another cut is never taken for it)."""
     return (
-        path.with_name(f"{path.stem}_backbone{path.suffix}"),
-        path.with_name(f"{path.stem}_heads{path.suffix}"),
+        path.with_name(f"{path.stem}_backbone{convs}{path.suffix}"),
+        path.with_name(f"{path.stem}_heads{convs}{path.suffix}"),
     )
 
 
@@ -55,7 +56,7 @@ def split_heads(
 def ensure_split(path: Path, convs: int = HEAD_CONVS) -> tuple[Path, Path]:
     """The backbone and heads files of the ONNX model ``path`` (written on first use)."""
     path = Path(path)
-    paths = split_paths(path)
+    paths = split_paths(path, convs)
     if all(p.is_file() and p.stat().st_mtime >= path.stat().st_mtime for p in paths):
         return paths
     for part, dst in zip(split_heads(onnx.load(str(path)), convs), paths, strict=True):

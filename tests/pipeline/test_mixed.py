@@ -78,6 +78,7 @@ def test_the_backbone_then_the_heads_in_fp32_give_the_model_s_outputs(
     local = tmp_path / model.name
     local.write_bytes(model.read_bytes())
     backbone_path, heads_path = ensure_split(local)
+    assert ensure_split(local, HEAD_CONVS + 8)[0] != backbone_path  # each cut has its files
     first, second = _fp32(backbone_path), _fp32(heads_path)
     cut = [i.name for i in second.get_inputs()]
     middle = first.run(cut, {"input_1": crops})
