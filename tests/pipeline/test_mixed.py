@@ -190,3 +190,30 @@ def test_bf16_where_it_cannot_run_is_a_clear_error_and_auto_keeps_fp32(
     with pytest.raises(ModelsError, match="AVX512_BF16"):
         resolve_precision(EstimatorOptions(precision="bf16"))
     assert resolve_precision(EstimatorOptions(precision="fp16")) == "fp16"
+
+
+def test_auto_is_bf16_only_for_the_measured_variant(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a CPU with bf16, auto takes mixed precision for BlazePose full only (lite and heavy
+    were measured 1.1 and 0.7 px, 19 and 21 mm off fp32); bf16 asked for takes it for any."""
+    monkeypatch.setattr("xnect.pipeline.mixed.native_bf16", lambda: True)
+    assert resolve_precision(EstimatorOptions(precision="auto", landmarks="full")) == "bf16"
+    for variant in ("lite", "heavy"):
+        assert resolve_precision(EstimatorOptions(precision="auto", landmarks=variant)) == "fp32"
+        assert resolve_precision(EstimatorOptions(precision="bf16", landmarks=variant)) == "bf16"
+
+
+def test_openvino_failing_to_load_leaves_auto_on_fp32_and_fails_bf16_clearly(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr("xnect.pipeline.mixed.native_bf16", lambda: True)
+
+    def broken(*args: object) -> None:
+        raise RuntimeError("Exception from src/inference/src/cpp/core.cpp: no CPU plugin")
+
+    monkeypatch.setattr("xnect.pipeline.loading._mixed_landmarker", broken)
+    with caplog.at_level("WARNING", logger="xnect.loading"):
+        auto = load_default_estimator(None, EstimatorOptions(precision="auto"))
+    assert auto.options.precision == "fp32" and auto.follower is auto.landmarker
+    assert "OpenVINO could not load BlazePose" in caplog.text
+    with pytest.raises(ModelsError, match="precision bf16: OpenVINO could not load"):
+        load_default_estimator(None, EstimatorOptions(precision="bf16"))

@@ -5,6 +5,7 @@ The one place where the runtime reaches into ``xnect_models`` (model build and c
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -15,7 +16,10 @@ from xnect.pipeline.types import PoseEstimator
 if TYPE_CHECKING:
     import onnxruntime as ort
 
+    from xnect.pipeline.blazepose import BlazePoseLandmarker
     from xnect.pipeline.perframe import DefaultEstimator, EstimatorOptions
+
+log = logging.getLogger("xnect.loading")
 
 
 class ModelsError(ValueError):
@@ -57,10 +61,17 @@ def load_estimator(
     return load_native_estimator(path, NativeOptions(threads=threads))
 
 
+# The BlazePose variants whose mixed precision was measured close enough to fp32 to be the
+# default: against fp32 on 26 labelled people full is 0.53 px and 10.4 mm off (person flag
+# 0.015), heavy 0.73 px and 21 mm (flag 0.12), lite 1.06 px and 19 mm (flag 0.11)
+AUTO_BF16_LANDMARKS = ("full",)
+
+
 def resolve_precision(options: EstimatorOptions) -> str:
     """The precision ``options.precision`` comes to here: ``auto`` is bf16 where every
-    provider is the CPU and the CPU computes bfloat16 natively (``mixed.native_bf16``), else
-    fp32. Raises ModelsError for bf16 where that does not hold."""
+    provider is the CPU, the CPU computes bfloat16 natively (``mixed.native_bf16``) and the
+    landmark variant is one of ``AUTO_BF16_LANDMARKS``, else fp32. Raises ModelsError for
+    bf16 where the first two do not hold."""
     from xnect.pipeline.accel import CPU
     from xnect.pipeline.mixed import native_bf16
 
@@ -72,6 +83,8 @@ def resolve_precision(options: EstimatorOptions) -> str:
             "precision bf16: expected the CPU provider alone, a CPU with bfloat16 instructions "
             "(AVX512_BF16 or AMX) and OpenVINO installed; use fp32 or auto"
         )
+    if options.precision == "auto" and options.landmarks not in AUTO_BF16_LANDMARKS:
+        return "fp32"
     return "bf16" if usable else "fp32"
 
 
@@ -85,7 +98,6 @@ def load_default_estimator(
 
     from xnect.pipeline.accel import on_device
     from xnect.pipeline.blazepose import BlazePoseLandmarker
-    from xnect.pipeline.mixed import MixedSession
     from xnect.pipeline.movenet import MoveNetMultiPose
     from xnect.pipeline.perframe import (
         DefaultEstimator,
@@ -103,6 +115,7 @@ def load_default_estimator(
 
         paths = {name: ensure_fp16(path) for name, path in paths.items()}
     path = paths[f"blazepose_{opts.landmarks}"]
+    asked = opts.precision
     opts = replace(opts, precision=resolve_precision(opts))
     landmarks = make_session(path, opts, fixed_shapes=True)  # ≤ 16 crops a call: few shapes
     lanes, per_lane = landmark_lanes(opts, landmarks)
@@ -116,21 +129,38 @@ def load_default_estimator(
     landmarker = BlazePoseLandmarker(landmarks, chunk=chunk, lane_session=lane, lanes=lanes)
     follower = None
     if opts.precision == "bf16":  # the followed people: the backbone in bf16, the heads in fp32
-        from xnect_models.heads import ensure_split
-
-        backbone, heads = ensure_split(path)
-        cores = opts.threads or os.cpu_count() or 1
-        mixed = MixedSession(backbone, heads, threads=cores)
-        mixed_lane = (
-            MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes)
-            if lanes > 1
-            else None
-        )
-        follower = BlazePoseLandmarker(
-            cast("ort.InferenceSession", mixed),
-            chunk=chunk,
-            lane_session=cast("ort.InferenceSession | None", mixed_lane),
-            lanes=lanes,
-        )
+        try:
+            follower = _mixed_landmarker(path, opts, chunk, lanes, per_lane)
+        except Exception as e:  # OpenVINO failing here: auto keeps fp32, bf16 was asked for
+            if asked == "bf16":
+                raise ModelsError(f"precision bf16: OpenVINO could not load BlazePose: {e}") from e
+            log.warning("precision auto: OpenVINO could not load BlazePose (%s); fp32", e)
+            opts = replace(opts, precision="fp32")
     proposer = PersonProposer(detector, opts.proposals, lanes=lanes)
     return DefaultEstimator(proposer, landmarker, opts, follower=follower)
+
+
+def _mixed_landmarker(
+    path: Path, opts: EstimatorOptions, chunk: int, lanes: int, per_lane: int
+) -> BlazePoseLandmarker:
+    """BlazePose ``path`` in mixed precision (``mixed.MixedSession``), one OpenVINO stream a
+    lane, as ``load_default_estimator`` lays out the fp32 one."""
+    from xnect_models.heads import ensure_split
+
+    from xnect.pipeline.blazepose import BlazePoseLandmarker
+    from xnect.pipeline.mixed import MixedSession
+
+    backbone, heads = ensure_split(path)
+    cores = opts.threads or os.cpu_count() or 1
+    mixed = MixedSession(backbone, heads, threads=cores)
+    lane = (
+        MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes)
+        if lanes > 1
+        else None
+    )
+    return BlazePoseLandmarker(
+        cast("ort.InferenceSession", mixed),
+        chunk=chunk,
+        lane_session=cast("ort.InferenceSession | None", lane),
+        lanes=lanes,
+    )

@@ -41,12 +41,13 @@ def native_bf16() -> bool:
     default inference precision is bf16 only where the CPU has bf16 instructions)."""
     try:
         import openvino as ov
-    except ImportError:
+
+        core = ov.Core()
+        if "CPU" not in core.available_devices:
+            return False
+        return bool(core.get_property("CPU", "INFERENCE_PRECISION_HINT") == ov.Type.bf16)
+    except Exception:  # not installed, or its CPU plugin refuses this machine: fp32
         return False
-    core = ov.Core()
-    if "CPU" not in core.available_devices:
-        return False
-    return bool(core.get_property("CPU", "INFERENCE_PRECISION_HINT") == ov.Type.bf16)
 
 
 class MixedSession:

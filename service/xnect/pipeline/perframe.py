@@ -88,7 +88,8 @@ class EstimatorOptions:
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     # "fp16": models converted to float16 (I/O stays float32), for GPUs; "bf16": on a CPU,
     # BlazePose's backbone in bfloat16 (``mixed``); "auto": bf16 where the CPU computes it
-    # natively and the providers are the CPU, else fp32
+    # natively, the providers are the CPU and the variant is full, else fp32
+    # (``loading.resolve_precision``)
     precision: str = "auto"
     landmark_lanes: int = 0
 
