@@ -11,8 +11,9 @@ half in the frame 0.58 → 0.47, under the 0.5 a new person needs; a mocap camer
 over the 0.8 a weak proposal needs), so only the people followed from the previous frame
 run here (``DefaultEstimator(follower=)``); new people keep fp32.
 
-``precision`` ``auto`` (the default) takes this where ``native_bf16`` says so and fp32
-elsewhere; ``bf16`` asks for it; ``fp32`` keeps ONNX Runtime's fp32 everywhere.
+``precision`` ``auto`` (the default) takes this for BlazePose full where ``native_bf16``
+says so and fp32 elsewhere (``loading.resolve_precision``); ``bf16`` asks for it; ``fp32``
+keeps ONNX Runtime's fp32 everywhere.
 """
 
 from __future__ import annotations
