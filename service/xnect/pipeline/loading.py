@@ -6,7 +6,6 @@ The one place where the runtime reaches into ``xnect_models`` (model build and c
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
@@ -77,14 +76,14 @@ def resolve_precision(options: EstimatorOptions) -> str:
 
     if options.precision not in ("auto", "bf16"):
         return options.precision
+    if options.precision == "auto" and options.landmarks not in AUTO_BF16_LANDMARKS:
+        return "fp32"  # without asking OpenVINO (a photo's heavy model)
     usable = set(options.providers) == {CPU} and native_bf16()
     if options.precision == "bf16" and not usable:
         raise ModelsError(
             "precision bf16: expected the CPU provider alone, a CPU with bfloat16 instructions "
             "(AVX512_BF16 or AMX) and OpenVINO installed; use fp32 or auto"
         )
-    if options.precision == "auto" and options.landmarks not in AUTO_BF16_LANDMARKS:
-        return "fp32"
     return "bf16" if usable else "fp32"
 
 
@@ -149,10 +148,10 @@ def _mixed_landmarker(
 
     from xnect.pipeline.blazepose import BlazePoseLandmarker
     from xnect.pipeline.mixed import MixedSession
+    from xnect.pipeline.perframe import cpu_threads
 
     backbone, heads = ensure_split(path)
-    cores = opts.threads or os.cpu_count() or 1
-    mixed = MixedSession(backbone, heads, threads=cores)
+    mixed = MixedSession(backbone, heads, threads=cpu_threads(opts))
     lane = (
         MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes)
         if lanes > 1

@@ -435,12 +435,17 @@ def pose_similarity(poses: np.ndarray, ref: np.ndarray, ref_confidence: np.ndarr
     return oks(np.asarray(poses, np.float64), labelled, area)
 
 
+def cpu_threads(options: EstimatorOptions) -> int:
+    """The CPU threads the models share: ``options.threads``, or one per core."""
+    return options.threads or os.cpu_count() or 1
+
+
 def landmark_lanes(options: EstimatorOptions, session: ort.InferenceSession) -> tuple[int, int]:
     """(lanes, intra-op threads per lane) for the landmark model: lanes only on a CPU
     provider, ``options.landmark_lanes`` or two where there are at least two cores, the
     cores shared among them."""
     if on_device(session):
         return 1, 0
-    cores = options.threads or os.cpu_count() or 1
+    cores = cpu_threads(options)
     lanes = options.landmark_lanes or (2 if cores >= 2 else 1)
     return lanes, max(1, cores // lanes)
