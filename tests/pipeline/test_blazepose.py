@@ -417,6 +417,45 @@ def test_two_lanes_give_the_one_call_landmarks(
         BlazePoseLandmarker(landmarker.session, lanes=2)
 
 
+def test_landmark_cuts_each_call_s_crops_on_its_lane_and_gives_what_run_does(
+    landmarker: BlazePoseLandmarker, shared_data: Path, h36m: dict[str, Any]
+) -> None:
+    """``landmark`` over several frames (one of them with nobody, one with a person twice)
+    gives ``run`` on their crops, in order, on one session and over two lanes, call after
+    call (each lane's buffers reused, grown for a larger call); a bad frame is refused."""
+    from xnect_models.build import ensure_models
+
+    path = ensure_models(None, names=["blazepose_full"])["blazepose_full"]
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    lane = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    laned = BlazePoseLandmarker(landmarker.session, chunk=2, lane_session=lane, lanes=2)
+    frames = _h36m_frames(shared_data, h36m)
+    images = [f["image"] for f in frames]
+    rois = [
+        rois_from_keypoints(f["kp"][None], f["sc"][None], f["image"].shape[1], f["image"].shape[0])
+        for f in frames
+    ]
+    rois[1] = Rois(*(np.concatenate([a, a]) for a in (rois[1].center, rois[1].size,
+                                                       rois[1].rotation)))  # fmt: skip
+    rois[2] = Rois(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    cut = [crop_rois(image, r) for image, r in zip(images, rois, strict=True) if len(r)]
+    want = landmarker.run(np.concatenate([c[0] for c in cut]), np.concatenate([c[1] for c in cut]))
+    assert len(want) == sum(len(r) for r in rois) >= 4
+    for lm in (landmarker, laned, laned):  # laned twice: its lanes' buffers are reused
+        got = lm.landmark(images, rois)
+        np.testing.assert_allclose(got.landmarks_2d, want.landmarks_2d, atol=0.05)
+        np.testing.assert_allclose(got.world, want.world, atol=1e-4)
+        np.testing.assert_allclose(got.pose_flag, want.pose_flag, atol=1e-4)
+    one = laned.landmark(images[:1], rois[:1])  # a smaller call after larger ones
+    np.testing.assert_allclose(one.world, want.world[:1], atol=1e-4)
+    assert len(laned.landmark(images[2:3], rois[2:3])) == 0
+    with pytest.raises(ValueError, match="frame_bgr"):
+        laned.landmark([images[0][:, :, 0]], rois[:1])
+    with pytest.raises(ValueError, match="rois"):
+        laned.landmark(images, rois[:1])
+
+
 def test_lane_jobs_cover_the_batch_in_order_largest_first_and_end_one_crop_a_call() -> None:
     """The calls cover crops 0..p-1 once, in order; none is larger than the chunk; sizes never
     grow; the last ``lanes`` calls take one crop each (a lane slowed by other work then

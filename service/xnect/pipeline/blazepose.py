@@ -5,7 +5,8 @@
    alignment points hip centre → full-body point, rotation so that the body is upright (target
    angle 90°), a square whose side is the full-body circle's diameter times 1.25.
 2. ``crop_rois``: the 256 × 256 RGB crops (``cv2.warpAffine``, zero border) and their affines.
-3. ``BlazePoseLandmarker.run``: all crops in one ONNX call, landmarks mapped back to the frame.
+3. ``BlazePoseLandmarker.landmark`` (regions of frames) or ``run`` (crops): batched ONNX calls,
+   landmarks mapped back to the frame.
 4. ``landmarks_to_skeleton``: the 33 landmarks onto the project skeleton (``xnect.skeleton``).
 
 Pixel coordinates use the pixel-centre convention (pixel (0, 0) is centred at 0.0); the model's
@@ -17,7 +18,8 @@ screen).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 
@@ -256,21 +258,38 @@ def crop_rois(
 
     frame_bgr: (H, W, 3) uint8. Outside the frame the crop is 0 (black).
     """
+    check_frame(frame_bgr)
+    affines = roi_affines(rois, size)
+    crops = np.empty((len(rois), size, size, 3), np.float32)
+    warp_crops([frame_bgr] * len(rois), affines, crops, np.empty(crops.shape, np.uint8))
+    return crops, affines
+
+
+def check_frame(frame_bgr: np.ndarray) -> None:
+    """Raise ValueError unless frame_bgr is a (H, W, 3) uint8 image."""
     if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
         raise ValueError(
             f"frame_bgr: expected (H, W, 3) uint8, got {frame_bgr.shape} {frame_bgr.dtype}"
         )
-    affines = roi_affines(rois, size)
-    pixels = np.empty((len(rois), size, size, 3), dtype=np.uint8)
-    for i, a in enumerate(affines):
+
+
+def warp_crops(
+    frames_bgr: Sequence[np.ndarray], affines: np.ndarray, out: np.ndarray, pixels: np.ndarray
+) -> np.ndarray:
+    """Crop k of frames_bgr[k] (H, W, 3) uint8 under affines[k] (P, 2, 3) into out (P, S, S,
+    3) float32 RGB in [0, 1], through pixels (P, S, S, 3) uint8 (scratch); returns out. Out
+    of the frame the crop is 0 (black). Writing into buffers a caller keeps spares the
+    allocation (6 crops: 4.7 MB a frame, ~800 fresh pages and their faults). The frames are
+    not checked here (``check_frame``)."""
+    size = out.shape[1]
+    for i, (frame, a) in enumerate(zip(frames_bgr, affines, strict=True)):
         cv2.warpAffine(
-            frame_bgr, a, (size, size), dst=pixels[i], flags=cv2.INTER_LINEAR,
+            frame, a, (size, size), dst=pixels[i], flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0),
         )  # fmt: skip
         cv2.cvtColor(pixels[i], cv2.COLOR_BGR2RGB, dst=pixels[i])
     # One contiguous scaling pass (a reversed-channel view costs 5× as much).
-    crops = np.multiply(pixels, np.float32(1.0 / 255.0), dtype=np.float32)
-    return crops, affines
+    return np.multiply(pixels, np.float32(1.0 / 255.0), out=out)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -427,6 +446,7 @@ class BlazePoseLandmarker:
         self.lane_session = lane_session
         self.lanes = lanes
         self._pool = ThreadPoolExecutor(lanes, "landmarks") if lanes > 1 else None
+        self._local = threading.local()  # each calling thread's crop buffers
 
     def release_memory(self) -> None:
         """Hand the runtime's unused memory back (``accel.shrink_arena``), every session."""
@@ -446,35 +466,69 @@ class BlazePoseLandmarker:
         """
         _check("crops", crops, (None, CROP_SIZE, CROP_SIZE, 3))
         _check("affines", affines, (crops.shape[0], 2, 3))
-        p = crops.shape[0]
-        if p == 0:
-            return decode_landmarks(
-                np.zeros((0, NUM_MODEL_LANDMARKS * 5)),
-                np.zeros((0, NUM_MODEL_LANDMARKS * 3)),
-                np.zeros((0, 1)),
-                np.zeros((0, 2, 3)),
-            )
+        return self._calls(affines, lambda job: crops[job], shared)
+
+    def landmark(
+        self, frames: Sequence[np.ndarray], rois: Sequence[Rois], shared: bool = False
+    ) -> LandmarkBatch:
+        """BlazePose on the regions rois[i] of frames[i] (H, W, 3) BGR uint8, every frame's
+        in turn, as ``run`` on their crops (``crop_rois``). Each call cuts its own crops, on
+        the lane that runs it, into that thread's buffers: the lanes crop at the same time,
+        and no frame allocates crops (6 crops cut on the calling thread before the lanes
+        started took 4-6 ms of a 640 × 480 frame's 38 on 2 cores, the lanes idle)."""
+        if len(rois) != len(frames):
+            raise ValueError(f"rois: expected {len(frames)} entries, got {len(rois)}")
+        for f in frames:
+            check_frame(f)
+        counts = [len(r) for r in rois]
+        owner = np.repeat(np.arange(len(frames)), counts)  # (P,) the frame of each crop
+        affines = (
+            np.concatenate([roi_affines(r) for r, n in zip(rois, counts, strict=True) if n])
+            if sum(counts)
+            else np.zeros((0, 2, 3))
+        )
+
+        def crops(job: slice) -> np.ndarray:
+            rows = range(*job.indices(len(owner)))
+            out, pixels = self._buffers(len(rows))
+            return warp_crops([frames[owner[i]] for i in rows], affines[job], out, pixels)
+
+        return self._calls(affines, crops, shared)
+
+    def _buffers(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """This thread's crop buffers for n crops: float32 (n, 256, 256, 3) and its uint8
+        scratch, grown when a call needs more."""
+        have: tuple[np.ndarray, np.ndarray] | None = getattr(self._local, "buffers", None)
+        if have is None or len(have[0]) < n:
+            shape = (n, CROP_SIZE, CROP_SIZE, 3)
+            have = self._local.buffers = (np.empty(shape, np.float32), np.empty(shape, np.uint8))
+        return have[0][:n], have[1][:n]
+
+    def _calls(
+        self, affines: np.ndarray, crops: Callable[[slice], np.ndarray], shared: bool
+    ) -> LandmarkBatch:
+        """The P = len(affines) crops' landmarks, ``crops(job)`` giving the crops of a call
+        (on the thread that runs it)."""
+        p = affines.shape[0]
         names = [self.LD_3D, self.POSE_FLAG, self.WORLD_3D]
 
-        def call(session: ort.InferenceSession, part: np.ndarray) -> list[np.ndarray]:
-            runs = [
-                session.run(
-                    names,
-                    {self.input_name: np.ascontiguousarray(part[i : i + self.chunk], np.float32)},
-                )
-                for i in range(0, len(part), self.chunk)
-            ]
-            return [np.concatenate([r[k] for r in runs]) for k in range(3)]
+        def call(session: ort.InferenceSession, job: slice) -> list[np.ndarray]:
+            part = np.ascontiguousarray(crops(job), np.float32)
+            return list(session.run(names, {self.input_name: part}))
 
+        chunks = [slice(i, min(i + self.chunk, p)) for i in range(0, p, self.chunk)]
         if p == 1 and shared and self.lane_session is not None:
-            outs = [call(self.lane_session, crops)]
-        elif self._pool is None or p == 1:
-            outs = [call(self.session, crops)]
+            outs = [call(self.lane_session, slice(0, 1))]
+        elif self._pool is None or p <= 1:
+            outs = [call(self.session, job) for job in chunks]
         else:
             lane = self.lane_session
             assert lane is not None
             jobs = lane_jobs(p, self.lanes, self.chunk)
-            outs = list(self._pool.map(lambda job: call(lane, crops[job]), jobs))
+            outs = list(self._pool.map(lambda job: call(lane, job), jobs))
+        if not outs:
+            outs = [[np.zeros((0, NUM_MODEL_LANDMARKS * 5)), np.zeros((0, 1)),
+                     np.zeros((0, NUM_MODEL_LANDMARKS * 3))]]  # fmt: skip
         ld, flag, world = (np.concatenate([o[k] for o in outs]) for k in range(3))
         return decode_landmarks(ld, world, flag, affines)
 

@@ -32,11 +32,9 @@ from xnect.pipeline.accel import (
     session_options,
 )
 from xnect.pipeline.blazepose import (
-    CROP_SIZE,
     BlazePoseLandmarker,
     LandmarkBatch,
     Rois,
-    crop_rois,
     landmarks_to_skeleton,
     rois_from_keypoints,
     rois_from_landmarks,
@@ -316,13 +314,7 @@ class DefaultEstimator:
         """BlazePose on the given regions of every frame, in one batch (frame by frame), on
         ``landmarker`` (default: the new people's); shared: proposals run beside it
         (``BlazePoseLandmarker.run``)."""
-        run = (landmarker or self.landmarker).run
-        crops = [crop_rois(f, r) for f, r in zip(frames, rois, strict=True) if len(r)]
-        if not crops:
-            return run(np.zeros((0, CROP_SIZE, CROP_SIZE, 3), np.float32), np.zeros((0, 2, 3)))
-        return run(
-            np.concatenate([c[0] for c in crops]), np.concatenate([c[1] for c in crops]), shared
-        )
+        return (landmarker or self.landmarker).landmark(frames, rois, shared)
 
 
 def _as_rois(regions: np.ndarray) -> Rois:
