@@ -124,6 +124,28 @@ def test_mixed_precision_stays_near_fp32_on_real_people(model: Path, crops: np.n
     np.testing.assert_allclose(laned.world, alone.world, atol=1e-5)
 
 
+@needs_bf16
+def test_the_backbone_compiled_for_fixed_batch_sizes_gives_the_dynamic_one_s_outputs(
+    model: Path, crops: np.ndarray
+) -> None:
+    """Calls of 1 and 2 crops run on the fixed-shape models, bit for bit what the dynamic one
+    gives; a call of another size compiles the dynamic one then, and is right too."""
+    backbone, heads = ensure_split(model)
+    fixed = MixedSession(backbone, heads, threads=1, batches=(1, 2))
+    dynamic = MixedSession(backbone, heads, threads=1)
+    for n in (1, 2):
+        got = fixed.run(NAMES, {"input_1": crops[:n]})
+        for g, w in zip(got, dynamic.run(NAMES, {"input_1": crops[:n]}), strict=True):
+            np.testing.assert_array_equal(g, w)
+    assert fixed._dynamic is None  # never needed so far
+    got = fixed.run(NAMES, {"input_1": crops[:3]})
+    for g, w in zip(got, dynamic.run(NAMES, {"input_1": crops[:3]}), strict=True):
+        np.testing.assert_array_equal(g, w)
+    assert got[0].shape[0] == 3 and fixed._dynamic is not None
+    with pytest.raises(ValueError, match="batches"):
+        MixedSession(backbone, heads, threads=1, batches=(0,))
+
+
 # A fresh process: MixedSession built on the main thread, then 16 threads, each with its own
 # request made beforehand, make their first call at the same moment.
 FIRST_CALLS = """

@@ -143,7 +143,8 @@ def _mixed_landmarker(
     path: Path, opts: EstimatorOptions, chunk: int, lanes: int, per_lane: int
 ) -> BlazePoseLandmarker:
     """BlazePose ``path`` in mixed precision (``mixed.MixedSession``), one OpenVINO stream a
-    lane, as ``load_default_estimator`` lays out the fp32 one."""
+    lane, as ``load_default_estimator`` lays out the fp32 one, its backbone compiled for
+    each call's size (1 to ``chunk`` crops)."""
     from xnect_models.heads import ensure_split
 
     from xnect.pipeline.blazepose import BlazePoseLandmarker
@@ -151,9 +152,10 @@ def _mixed_landmarker(
     from xnect.pipeline.perframe import cpu_threads
 
     backbone, heads = ensure_split(path)
-    mixed = MixedSession(backbone, heads, threads=cpu_threads(opts))
+    batches = tuple(range(1, chunk + 1))  # every call's size: fixed shapes
+    mixed = MixedSession(backbone, heads, threads=cpu_threads(opts), batches=batches)
     lane = (
-        MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes)
+        MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes, batches=batches)
         if lanes > 1
         else None
     )

@@ -55,35 +55,56 @@ class MixedSession:
     """What the landmarker uses of an ``ort.InferenceSession`` (``run``, ``get_inputs``,
     ``get_outputs``, ``get_providers``) for BlazePose cut at its heads: the backbone on
     OpenVINO in bf16 with ``threads`` threads, ``streams`` calls at a time (one a lane: each
-    calling thread has its own request), then the heads on a single-threaded ONNX Runtime
+    calling thread has its own requests), then the heads on a single-threaded ONNX Runtime
     session in fp32. OpenVINO's threads are not pinned to cores: they share them with the
     pipeline's other threads."""
 
-    def __init__(self, backbone: Path, heads: Path, threads: int, streams: int = 1) -> None:
+    def __init__(
+        self,
+        backbone: Path,
+        heads: Path,
+        threads: int,
+        streams: int = 1,
+        batches: tuple[int, ...] = (),
+    ) -> None:
+        """batches: the batch sizes the backbone is also compiled for with a fixed input
+        shape (the landmarker's calls take 1 to ``chunk`` crops); other sizes run on the
+        dynamic one. A fixed shape spares OpenVINO's shape work on every call: one thread,
+        one crop 6.3-7.0 → 4.3-5.4 ms, two 9.3-10.8 → 9.4 ms (Zen 5)."""
         import openvino as ov
 
-        if threads < 1 or streams < 1:
-            raise ValueError(f"threads, streams: expected ≥ 1, got {threads}, {streams}")
+        if threads < 1 or streams < 1 or any(b < 1 for b in batches):
+            raise ValueError(
+                f"threads, streams, batches: expected ≥ 1, got {threads}, {streams}, {batches}"
+            )
         core = ov.Core()
-        self._backbone = core.compile_model(
-            core.read_model(str(backbone)),
-            "CPU",
-            {
-                "INFERENCE_PRECISION_HINT": "bf16",
-                "INFERENCE_NUM_THREADS": threads,
-                "NUM_STREAMS": streams,
-                "ENABLE_CPU_PINNING": False,
-            },
-        )
+        config = {
+            "INFERENCE_PRECISION_HINT": "bf16",
+            "INFERENCE_NUM_THREADS": threads,
+            "NUM_STREAMS": streams,
+            "ENABLE_CPU_PINNING": False,
+        }
+
+        def compiled(batch: int | None) -> Any:
+            model = core.read_model(str(backbone))
+            if batch is not None:
+                model.reshape({model.input(0).get_any_name(): [batch, CROP_SIZE, CROP_SIZE, 3]})
+            return core.compile_model(model, "CPU", config)
+
+        self._fixed = {b: compiled(b) for b in sorted(set(batches))}
+        self._compile_dynamic = lambda: compiled(None)
+        self._dynamic: Any = None if self._fixed else compiled(None)  # else on first need
+        self._compiling = threading.Lock()
         self._heads = ort.InferenceSession(
             str(heads), sess_options=session_options(1, mem_pattern=True), providers=[CPU]
         )
-        self._cut = [(i.name, self._backbone.output(i.name)) for i in self._heads.get_inputs()]
-        self._input = self._backbone.input(0).get_any_name()
+        self._cut = [i.name for i in self._heads.get_inputs()]  # the backbone's outputs
+        self._input = (self._dynamic or next(iter(self._fixed.values()))).input(0).get_any_name()
         self._requests = threading.local()
         with _FIRST_USE:  # one call here, before any lane can make its first
             names = [o.name for o in self._heads.get_outputs()]
-            self.run(names, {self._input: np.zeros((1, CROP_SIZE, CROP_SIZE, 3), np.float32)})
+            for b in self._fixed or (1,):
+                self.run(names, {self._input: np.zeros((b, CROP_SIZE, CROP_SIZE, 3), np.float32)})
 
     def get_inputs(self) -> list[Any]:
         return [_Arg(self._input)]
@@ -98,12 +119,24 @@ class MixedSession:
         self, names: list[str], feeds: dict[str, np.ndarray], options: Any = None
     ) -> list[np.ndarray]:
         """The outputs ``names`` for the one input in ``feeds`` (N, 256, 256, 3) float32."""
-        request = getattr(self._requests, "request", None)
+        crops = np.ascontiguousarray(feeds[self._input], np.float32)
+        requests = getattr(self._requests, "by_batch", None)
+        if requests is None:
+            requests = self._requests.by_batch = {}
+        model = self._fixed.get(len(crops)) or self._dynamic_model()
+        request = requests.get(id(model))
         if request is None:
-            request = self._requests.request = self._backbone.create_infer_request()
-        got = request.infer({0: np.ascontiguousarray(feeds[self._input], np.float32)})
-        middle = {name: np.asarray(got[port]) for name, port in self._cut}
+            request = requests[id(model)] = model.create_infer_request()
+        got = request.infer({0: crops})
+        middle = {name: np.asarray(got[name]) for name in self._cut}
         return list(self._heads.run(names, middle, options))
+
+    def _dynamic_model(self) -> Any:
+        """The backbone compiled for any batch size (compiled on first need)."""
+        with self._compiling:
+            if self._dynamic is None:
+                self._dynamic = self._compile_dynamic()
+            return self._dynamic
 
 
 class _Arg:
