@@ -312,8 +312,8 @@ class DefaultEstimator:
         landmarker: BlazePoseLandmarker | None = None,
     ) -> LandmarkBatch:
         """BlazePose on the given regions of every frame, in one batch (frame by frame), on
-        ``landmarker`` (default: the new people's); shared: proposals run beside it
-        (``BlazePoseLandmarker.run``)."""
+        ``landmarker`` (default: the new people's), each lane cutting its own crops; shared:
+        proposals run beside it (``BlazePoseLandmarker.landmark``)."""
         return (landmarker or self.landmarker).landmark(frames, rois, shared)
 
 
