@@ -449,6 +449,10 @@ def test_landmark_cuts_each_call_s_crops_on_its_lane_and_gives_what_run_does(
         np.testing.assert_allclose(got.pose_flag, want.pose_flag, atol=1e-4)
     one = laned.landmark(images[:1], rois[:1])  # a smaller call after larger ones
     np.testing.assert_allclose(one.world, want.world[:1], atol=1e-4)
+    assert laned._local.buffers[0].shape[0] == 1  # the calling thread's, for its one crop
+    laned.release_memory()  # the buffers go; the next calls make new ones
+    assert getattr(laned._local, "buffers", None) is None
+    np.testing.assert_allclose(laned.landmark(images, rois).world, want.world, atol=1e-4)
     assert len(laned.landmark(images[2:3], rois[2:3])) == 0
     with pytest.raises(ValueError, match="frame_bgr"):
         laned.landmark([images[0][:, :, 0]], rois[:1])

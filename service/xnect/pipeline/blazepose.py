@@ -449,11 +449,13 @@ class BlazePoseLandmarker:
         self._local = threading.local()  # each calling thread's crop buffers
 
     def release_memory(self) -> None:
-        """Hand the runtime's unused memory back (``accel.shrink_arena``), every session."""
+        """Hand the runtime's unused memory back (``accel.shrink_arena``), every session, and
+        the threads' crop buffers (each thread makes new ones at its next call)."""
         crop = {self.input_name: np.zeros((1, CROP_SIZE, CROP_SIZE, 3), np.float32)}
         for s in (self.session, self.lane_session):
             if s is not None:
                 shrink_arena(s, crop)
+        self._local = threading.local()
 
     def run(self, crops: np.ndarray, affines: np.ndarray, shared: bool = False) -> LandmarkBatch:
         """crops (P, 256, 256, 3) float32 RGB in [0, 1], affines (P, 2, 3) frame → crop.
