@@ -153,7 +153,9 @@ def _mixed_landmarker(
 
     backbone, heads = ensure_split(path)
     batches = tuple(range(1, chunk + 1))  # every call's size: fixed shapes
-    mixed = MixedSession(backbone, heads, threads=cpu_threads(opts), batches=batches)
+    # with lanes, the session with every thread only ever runs a single crop
+    alone = (1,) if lanes > 1 else batches
+    mixed = MixedSession(backbone, heads, threads=cpu_threads(opts), batches=alone)
     lane = (
         MixedSession(backbone, heads, threads=lanes * per_lane, streams=lanes, batches=batches)
         if lanes > 1
