@@ -16,6 +16,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_command(sub: Any) -> None:
     """Add ``bench`` to the ``xnect`` CLI's subparsers."""
+    from xnect.pipeline.types import PRECISIONS
+
     p = sub.add_parser("bench", help="benchmarks; prints JSON figures")
     p.add_argument(
         "what",
@@ -37,7 +39,7 @@ def add_command(sub: Any) -> None:
         default=None,
         help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
     )
-    p.add_argument("--precision", choices=["auto", "fp32", "fp16", "bf16"], default=None)
+    p.add_argument("--precision", choices=PRECISIONS, default=None)
     p.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
     p.add_argument("--landmarks", choices=["lite", "full", "heavy"], default=None)
     p.add_argument("--models", default=None, help="native model folder (backbone, native_people)")

@@ -41,6 +41,8 @@ def _cmd_train_distill(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from xnect.pipeline.types import PRECISIONS
+
     parser = argparse.ArgumentParser(prog="xnect", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -113,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="execution providers, e.g. trt,cuda,cpu (default: $XNECT_PROVIDERS)",
     )
-    p.add_argument("--precision", choices=["auto", "fp32", "fp16", "bf16"], default=None)
+    p.add_argument("--precision", choices=PRECISIONS, default=None)
     p.add_argument(
         "--landmarks",
         choices=["lite", "full", "heavy"],

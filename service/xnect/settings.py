@@ -15,6 +15,7 @@ import platformdirs
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from xnect.pipeline.types import PRECISIONS
 from xnect.tracking.camera import DEFAULT_HFOV_DEG as DEFAULT_FOV_DEG
 
 LOOPBACK_NAMES = frozenset({"localhost", "ip6-localhost"})
@@ -62,7 +63,7 @@ class Settings(BaseSettings):
     )
     precision: str = Field(
         "auto",
-        pattern="^(auto|fp32|fp16|bf16)$",
+        pattern=f"^({'|'.join(PRECISIONS)})$",
         description="model precision: auto (bf16 BlazePose where the CPU computes bfloat16 "
         "natively, else fp32), fp32, fp16 (GPU), bf16 (CPU)",
     )

@@ -23,8 +23,6 @@ CPU = "CPUExecutionProvider"
 CUDA = "CUDAExecutionProvider"
 TENSORRT = "TensorrtExecutionProvider"
 ALIASES = {"cpu": CPU, "cuda": CUDA, "gpu": CUDA, "tensorrt": TENSORRT, "trt": TENSORRT}
-# auto: bf16 where the CPU computes it natively (xnect.pipeline.mixed), else fp32
-PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 
 
 def parse_providers(text: str | Sequence[str] | None) -> tuple[str, ...]:

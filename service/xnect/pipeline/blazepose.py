@@ -482,13 +482,8 @@ class BlazePoseLandmarker:
             raise ValueError(f"rois: expected {len(frames)} entries, got {len(rois)}")
         for f in frames:
             check_frame(f)
-        counts = [len(r) for r in rois]
-        owner = np.repeat(np.arange(len(frames)), counts)  # (P,) the frame of each crop
-        affines = (
-            np.concatenate([roi_affines(r) for r, n in zip(rois, counts, strict=True) if n])
-            if sum(counts)
-            else np.zeros((0, 2, 3))
-        )
+        owner = np.repeat(np.arange(len(frames)), [len(r) for r in rois])  # (P,) each's frame
+        affines = np.concatenate([roi_affines(r) for r in rois]) if rois else np.zeros((0, 2, 3))
 
         def crops(job: slice) -> np.ndarray:
             rows = range(*job.indices(len(owner)))

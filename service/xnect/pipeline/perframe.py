@@ -24,7 +24,6 @@ import onnxruntime as ort
 
 from xnect.evaluation import oks
 from xnect.pipeline.accel import (
-    PRECISIONS,
     BoundSession,
     on_device,
     provider_options,
@@ -48,7 +47,7 @@ from xnect.pipeline.proposals import (
     merge_people,
 )
 from xnect.pipeline.schedule import FULL, ProposalPlan
-from xnect.pipeline.types import FramePoses, StageClock, StageTimings
+from xnect.pipeline.types import PRECISIONS, FramePoses, StageClock, StageTimings
 from xnect.skeleton import COCO_INDEX
 
 LANDMARK_VARIANTS = ("lite", "full", "heavy")

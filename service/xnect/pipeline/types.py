@@ -14,6 +14,10 @@ from xnect.skeleton import NUM_JOINTS
 if TYPE_CHECKING:
     from xnect.pipeline.schedule import ProposalPlan
 
+# The models' precisions (``EstimatorOptions.precision``, ``--precision``, XNECT_PRECISION);
+# auto: bf16 where the CPU computes it natively (``xnect.pipeline.mixed``), else fp32
+PRECISIONS = ("auto", "fp32", "fp16", "bf16")
+
 
 @dataclass(frozen=True)
 class FramePoses:
