@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: setup setup-test system-test-deps serve test lint
+.PHONY: setup setup-test system-test-deps js-test-deps serve test lint
 
 $(VENV)/.stamp-base: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,15 +19,22 @@ $(VENV)/.stamp-test: $(VENV)/.stamp-base
 
 setup: $(VENV)/.stamp-base
 
-setup-test: $(VENV)/.stamp-test system-test-deps
+setup-test: $(VENV)/.stamp-test system-test-deps js-test-deps
+
+# npm packages the tests read our files with (tests/js/package.json, pinned by its lock):
+# the Khronos glTF-Validator, three.js and three-vrm-animation.
+js-test-deps:
+	@if [ -f tests/js/package-lock.json ] && command -v npm >/dev/null; then \
+	  npm ci --prefix tests/js --no-audit --no-fund --silent; fi
 
 # Debian packages the tests use: real sample media (opencv-doc: vtest.avi), a real browser
-# (chromium) for the viewer page, and Blender, whose own importer reads our BVH files.
+# (chromium) for the viewer page, and Blender, whose own importers read our BVH and GLB files
+# (its glTF add-on needs Debian's python3-numpy).
 system-test-deps:
 	@if { [ ! -e /usr/share/doc/opencv-doc/examples/data/vtest.avi ] || [ ! -x /usr/bin/chromium ] \
-	  || [ ! -x /usr/bin/blender ]; } && command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	  || [ ! -x /usr/bin/blender ] || [ ! -d /usr/lib/python3/dist-packages/numpy ]; } && command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-	  opencv-doc chromium blender >/dev/null; fi
+	  opencv-doc chromium blender python3-numpy >/dev/null; fi
 
 serve: setup
 	$(VENV)/bin/xnect serve
