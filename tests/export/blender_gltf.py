@@ -7,6 +7,7 @@ JSON."""
 import json
 import sys
 import warnings
+from typing import Any
 
 import bpy
 import numpy
@@ -15,7 +16,7 @@ import numpy
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     if not hasattr(numpy, "bool"):
-        numpy.bool = bool
+        setattr(numpy, "bool", bool)  # noqa: B010
 
 args = sys.argv[sys.argv.index("--") + 1 :]
 path, out, fps = args[0], args[1], float(args[2])
@@ -23,10 +24,13 @@ bpy.ops.wm.read_factory_settings(use_empty=True)
 scene = bpy.context.scene
 scene.render.fps, scene.render.fps_base = round(fps), round(fps) / fps
 bpy.ops.import_scene.gltf(filepath=path)
-result = {"armatures": {}, "meshes": [o.name for o in bpy.data.objects if o.type == "MESH"]}
+result: dict[str, Any] = {
+    "armatures": {},
+    "meshes": [o.name for o in bpy.data.objects if o.type == "MESH"],
+}
 for arm in (o for o in bpy.data.objects if o.type == "ARMATURE"):
     action = arm.animation_data.action if arm.animation_data else None
-    entry = {
+    entry: dict[str, Any] = {
         "bones": [b.name for b in arm.data.bones],
         "action": None,
         "range": None,
