@@ -11,7 +11,7 @@ Formats (``FORMATS``), by ``--out`` suffix (``SUFFIXES``):
   suffix) the same files in it; rig ``xnect`` unless chosen (``export.bvh``);
 - ``glb``: every person an animated, skinned armature (``export.gltf``), or, with a
   ``character``, that character's GLB driven by the motion (``export.retarget``);
-- ``vrma``: one person's VRM animation (``export.vrma``);
+- ``vrma``: one person's VRM animation (``export.vrma``; by default the one seen longest);
 - ``fbx``: the GLB through Blender's FBX exporter (``export.fbx``).
 
 Every file is written to ``<name>.partial`` and renamed when complete (``xnect.files``).
@@ -128,13 +128,14 @@ def write_motion(
     person: int | None = None,
     min_seconds: float = 0.0,
 ) -> list[Path]:
-    """The people's motion (``people_motions``; ``person``: that id only) as ``fmt`` at
-    ``out`` (module doc); returns the files written. rig: the bone names (default ``xnect``
-    for BVH, ``DEFAULT_RIG`` for GLB and FBX; VRMA has its own). character: a humanoid
-    character's GLB (or VRM) to drive instead of our armature (``glb`` and ``fbx``; its
-    ``character_name`` for messages, ``bone_map`` its bone names where they are not found by
-    themselves). min_seconds: the span the people were kept for, for the message when none
-    was. ExportError (one line) when it cannot be written; nothing is left half-written."""
+    """The people's motion (``people_motions``) as ``fmt`` at ``out`` (module doc); returns
+    the files written. person: that id only (a VRMA or a character takes the person seen
+    longest unless told). rig: the bone names (default ``xnect`` for BVH, ``DEFAULT_RIG`` for
+    GLB and FBX; VRMA has its own). character: a humanoid character's GLB (or VRM) to drive
+    instead of our armature (``glb`` and ``fbx``; ``character_name`` for messages,
+    ``bone_map`` its bone names where they are not found by themselves). min_seconds: the
+    span the people were kept for, for the message when none was. ExportError (one line) when
+    it cannot be written; nothing is left half-written."""
     if fmt not in FORMATS:
         raise ExportError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "jsonl":
@@ -150,14 +151,17 @@ def write_motion(
     if fmt == "vrma":
         if rig not in (None, "vrm"):
             raise ExportError(f"rig {rig}: a VRMA names VRM humanoid bones; no rig to choose")
-        from xnect.export.vrma import vrma_bytes
+        from xnect.export.vrma import pick_person, vrma_bytes
 
-        return [_write_bytes(out, vrma_bytes(people[0]))]
+        return [_write_bytes(out, vrma_bytes(pick_person(people, person)))]
     if character is not None:
         from xnect.export.retarget import retarget_glb
 
-        glb = retarget_glb(list(motions), character, character_name, bone_map=bone_map,
-                           person=person)  # fmt: skip
+        try:  # ValueError naming the bones the character lacks, or a bad bone map
+            glb = retarget_glb(list(motions), character, character_name or "character",
+                               bone_map=bone_map, person=person)  # fmt: skip
+        except ValueError as exc:
+            raise ExportError(str(exc)) from exc
     else:
         from xnect.export.gltf import glb_bytes
 
