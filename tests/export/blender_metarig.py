@@ -1,9 +1,13 @@
 """Run inside Blender (``blender -b --factory-startup --python blender_metarig.py -- OUT.glb
-[--apose DEGREES]``): Blender's own human meta-rig (the rigify add-on), skinned to a mesh of
-one box per deform bone (each box weighted fully to its bone), exported as GLB by Blender's
-glTF exporter. ``--apose``: the arms turned down by DEGREES about each shoulder, in edit mode,
-before the mesh is made (an A-pose rest)."""
+[--arms-down DEGREES] [--bones FILE.json]``): Blender's own human meta-rig (the rigify
+add-on), skinned to a mesh of one box per deform bone (each box weighted fully to its bone),
+exported as GLB by Blender's glTF exporter. ``--arms-down``: the arms turned down by DEGREES
+(up where negative) about each shoulder, in edit mode, before the mesh is made (the
+meta-rig's arms are about 28° down). ``--bones FILE.json``: instead of the meta-rig, an
+armature of the bones the file lists (``[name, parent or null, head, tail, roll]``, Blender
+axes, metres and radians)."""
 
+import json
 import sys
 from math import radians
 
@@ -12,26 +16,41 @@ from mathutils import Matrix
 
 args = sys.argv[sys.argv.index("--") + 1 :]
 out = args[0]
-apose = float(args[args.index("--apose") + 1]) if "--apose" in args else 0.0
+down = float(args[args.index("--arms-down") + 1]) if "--arms-down" in args else 0.0
 
 bpy.ops.wm.read_factory_settings(use_empty=True)
-bpy.ops.preferences.addon_enable(module="rigify")
-bpy.ops.object.armature_human_metarig_add()
-arm = bpy.context.active_object
-arm.name = arm.data.name = "metarig"
-
-bpy.ops.object.mode_set(mode="EDIT")
+if "--bones" in args:
+    with open(args[args.index("--bones") + 1]) as fh:
+        listed = json.load(fh)
+    arm = bpy.data.objects.new("armature", bpy.data.armatures.new("armature"))
+    bpy.context.scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    for name, parent, head, tail, roll in listed:
+        bone = arm.data.edit_bones.new(name)
+        bone.head, bone.tail, bone.roll = head, tail, roll
+        if parent is not None:
+            bone.parent = arm.data.edit_bones[parent]
+else:
+    bpy.ops.preferences.addon_enable(module="rigify")
+    bpy.ops.object.armature_human_metarig_add()
+    arm = bpy.context.active_object
+    arm.name = arm.data.name = "metarig"
+    bpy.ops.object.mode_set(mode="EDIT")
 bones = arm.data.edit_bones
-if apose:
+if down:
     for side, sign in (("L", 1.0), ("R", -1.0)):
         top = bones[f"upper_arm.{side}"]
         pivot = top.head.copy()
         turn = (
             Matrix.Translation(pivot)
-            @ Matrix.Rotation(radians(-sign * apose), 4, "Y")
+            @ Matrix.Rotation(radians(sign * down), 4, "Y")
             @ Matrix.Translation(-pivot)
         )
-        for b in [top, *top.children_recursive]:
+        chain = [top, *top.children_recursive]
+        for b in chain:  # connected heads would follow their parent's tail, turned twice
+            b.use_connect = False
+        for b in chain:
             b.transform(turn)
 boxes = [(b.name, b.head.copy(), b.tail.copy()) for b in bones if b.use_deform]
 bpy.ops.object.mode_set(mode="OBJECT")

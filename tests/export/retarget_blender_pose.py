@@ -1,8 +1,8 @@
 """Run inside Blender (``blender -b --factory-startup --python retarget_blender_pose.py --
 IN.glb OUT.json FPS``): import a GLB with Blender's own glTF importer (the scene at FPS
 frames per second) and write, as JSON, its armature's bone names, the bones its first
-action's fcurves move, that action's frame range, and every bone's head (world coordinates,
-Blender's Z-up axes) at each frame of the range."""
+action's fcurves move, the numbers of keys its fcurves hold, that action's frame range, and
+every bone's head (world coordinates, Blender's Z-up axes) at each frame of the range."""
 
 import json
 import sys
@@ -29,6 +29,7 @@ assert action is not None, "the armature has no action"
 moved = sorted(
     {fc.data_path.split('"')[1] for fc in action.fcurves if fc.data_path.startswith("pose.bones")}
 )
+keys = sorted({len(fc.keyframe_points) for fc in action.fcurves})
 first, last = (round(v) for v in action.frame_range)
 frames = {}
 for f in range(first, last + 1):
@@ -38,6 +39,7 @@ result = {
     "bones": [b.name for b in arm.data.bones],
     "action": action.name,
     "moved": moved,
+    "keys": keys,
     "range": [first, last],
     "frames": frames,
 }
