@@ -404,3 +404,44 @@ def test_the_output_passes_the_khronos_validator(
         assert after["info"]["animationCount"] == 1
         gltf = pygltflib.GLTF2.load_from_bytes(out.read_bytes())
         assert (gltf.extensions or {}).keys() == (ext if name.endswith(".vrm") else {}).keys()
+
+
+@needs_blender
+def test_a_character_in_centimetres_under_a_scaled_node(
+    metarigs: dict[str, bytes], walkers: list[PersonMotion]
+) -> None:
+    """The meta-rig with its armature node scaled 0.01 (a matrix) and its bones in
+    centimetres (as FBX conversions make them): the same pose in the scene, the hips'
+    translation in centimetres."""
+    gltf = pygltflib.GLTF2.load_from_bytes(metarigs["as made"])
+    top = next(i for i, n in enumerate(gltf.nodes) if n.name == "metarig")
+    gltf.nodes[top].matrix = [0.01, 0, 0, 0, 0, 0.01, 0, 0, 0, 0, 0.01, 0, 0, 0, 0, 1]
+    stack = list(gltf.nodes[top].children)
+    while stack:
+        node = gltf.nodes[stack.pop()]
+        node.translation = [100.0 * v for v in node.translation or [0, 0, 0]]
+        stack.extend(node.children or [])
+    cm = read_character(b"".join(gltf.save_to_bytes()), "cm.glb")
+    m = read_character(metarigs["as made"], "metarig.glb")
+    np.testing.assert_allclose(cm.rest_positions(), m.rest_positions(), atol=1e-6)
+    person = choose_person(walkers)
+    a, b = retarget(person, m), retarget(person, cm)
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-6)
+    np.testing.assert_allclose(b.rotations, a.rotations, atol=1e-6)
+    np.testing.assert_allclose(b.translations, 100.0 * a.translations, atol=1e-4)
+
+
+@needs_blender
+def test_a_character_facing_minus_z(
+    metarigs: dict[str, bytes], walkers: list[PersonMotion]
+) -> None:
+    """The meta-rig turned half round at rest (facing −Z, as VRM 0.x avatars stand): it is
+    turned to face as we do, so its joints land where the unturned one's do."""
+    gltf = pygltflib.GLTF2.load_from_bytes(metarigs["as made"])
+    top = next(n for n in gltf.nodes if n.name == "metarig")
+    top.rotation = [0.0, 1.0, 0.0, 0.0]
+    turned = read_character(b"".join(gltf.save_to_bytes()), "turned.glb")
+    person = choose_person(walkers)
+    a = retarget(person, read_character(metarigs["as made"], "metarig.glb"))
+    b = retarget(person, turned)
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-6)

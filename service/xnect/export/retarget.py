@@ -18,6 +18,14 @@ own (hands, head) take their parent's A. Unmapped nodes keep their rest local po
 move so that the character's hip joints' midpoint follows ours times the legs' ratio (hip →
 knee → ankle), and the whole clip is raised or lowered once so that the character's lowest
 sole over the clip is on the floor.
+
+Measured (Blender's human meta-rig, a tracked walker, ``tests/export/test_retarget.py``): the
+bones point our way to 0.00°; the joints are 4.5 cm from ours after scaling on average (8.8
+cm at most), the proportions' own mismatch (its thighs are 54 % of its legs, ours 49 %; its
+hips narrower, its spine longer); with our proportions they land on ours to 0.00 mm (less the
+clip's one height). Tried and dropped: the hips node following our pelvis (rather than the
+hip joints' midpoint): the meta-rig's hips node sits 7 cm below its hip joints, so the clip
+had to come down 6.4 cm to the floor and the joints were 6.2 cm off on average.
 """
 
 from __future__ import annotations
@@ -304,17 +312,17 @@ def _descends(parents: np.ndarray, node: int, ancestor: int) -> bool:
 
 
 def humanoid_map(character: Character, bone_map: Mapping[str, str] | None = None) -> dict[str, int]:
-    """Our joint name → the character's node for its humanoid bones (module doc): the VRM
-    extension, else the preset whose names cover the most required bones; ``bone_map``'s
-    entries (humanoid or our joint name → bone name) go over either. ValueError, one line,
+    """Our joint name → the character's node for its humanoid bones (module doc): of the VRM
+    extension and the presets' names, the one that covers the most required bones (the
+    extension first); ``bone_map``'s entries (humanoid or our joint name → bone name) go over
+    it. ValueError, one line,
     naming the required bones still missing and what was tried."""
+    vrm = {_VRM_TO_JOINT[b]: n for b, n in character.vrm_bones.items() if b in _VRM_TO_JOINT}
+    maps = [vrm, *(_preset_map(character, rig) for rig in NAME_PRESETS)]
+    found = max(maps, key=lambda m: (sum(j in m for j in REQUIRED), len(m)))  # first of ties
+    tried = f"the {', '.join(NAME_PRESETS)} bone names"
     if character.vrm_bones:
-        found = {_VRM_TO_JOINT[b]: n for b, n in character.vrm_bones.items() if b in _VRM_TO_JOINT}
-        tried = "the VRM humanoid extension"
-    else:
-        maps = [_preset_map(character, rig) for rig in NAME_PRESETS]
-        found = max(maps, key=lambda m: (sum(j in m for j in REQUIRED), len(m)))
-        tried = f"the {', '.join(NAME_PRESETS)} bone names"
+        tried = f"the VRM humanoid extension, {tried}"
     if bone_map:
         found = {**found, **_user_map(character, bone_map)}
         tried += " and the bone map"
@@ -459,11 +467,9 @@ def _rest_floor(character: Character, joints: Mapping[str, int]) -> float:
 
 def _continuous(q: np.ndarray) -> np.ndarray:
     """(N, K, 4) quaternions, signs flipped so each is in the previous one's hemisphere."""
-    out = q.copy()
-    for t in range(1, out.shape[0]):
-        flip = np.sum(out[t] * out[t - 1], axis=-1) < 0
-        out[t, flip] *= -1.0
-    return out
+    step = np.where(np.sum(q[1:] * q[:-1], axis=-1) < 0, -1.0, 1.0)  # (N-1, K)
+    signs = np.concatenate([np.ones((1, q.shape[1])), np.cumprod(step, axis=0)])
+    return q * signs[..., None]
 
 
 def retarget(
