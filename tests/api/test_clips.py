@@ -1,19 +1,23 @@
-"""Clip jobs on a real worker: upload a real video, progress, JSONL and BVH results,
-deletion, and a kill -9 in the middle of a job followed by a restart that completes it."""
+"""Clip jobs on a real worker: upload a real video, progress, its results in every motion
+format (JSONL, BVH, GLB, VRMA, FBX; on a rig, of one person; refusals in one line), deletion,
+and a kill -9 in the middle of a job followed by a restart that completes it."""
 
 from __future__ import annotations
 
 import io
 import json
+import shutil
 import time
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pygltflib
 import pytest
 from _server import write_clip
 from _support.server import LiveServer, video_frames
+from xnect.export.rigs import bone_names
 
 
 @pytest.fixture(scope="module")
@@ -44,13 +48,19 @@ def wait_state(
     raise AssertionError(f"clip {clip_id} did not get there in {timeout} s: {info}")
 
 
+def disposition(response: httpx.Response) -> str:
+    """The file name the answer is to be saved as."""
+    return response.headers["content-disposition"].split("filename=")[1].strip('"')
+
+
 def bvh_files(response: httpx.Response) -> dict[str, str]:
-    """name → BVH text, from either a zip of BVH files or one BVH."""
+    """name → BVH text, from either a zip of BVH files (and its index.json) or one BVH."""
     if response.headers["content-type"].startswith("application/zip"):
         with zipfile.ZipFile(io.BytesIO(response.content)) as zf:
-            return {n: zf.read(n).decode() for n in zf.namelist()}
-    name = response.headers["content-disposition"].split("filename=")[1].strip('"')
-    return {name: response.text}
+            index = json.loads(zf.read("index.json"))
+            assert index["units"] == "cm" and index["rig"] == "xnect"
+            return {n: zf.read(n).decode() for n in zf.namelist() if n != "index.json"}
+    return {disposition(response): response.text}
 
 
 def check_bvh(files: dict[str, str], ids: set[int]) -> None:
@@ -100,11 +110,81 @@ def test_clip_upload_progress_results_and_delete(
     r = http.get(f"/v1/clips/{clip['id']}/result", params={"format": "bvh"}, headers=token)
     assert r.status_code == 200, r.text
     check_bvh(bvh_files(r), ids)
+    check_motion_formats(http, clip["id"], token, ids, folder)
 
     assert http.delete(f"/v1/clips/{clip['id']}").status_code == 403
     assert http.delete(f"/v1/clips/{clip['id']}", headers=token).status_code == 204
     assert http.get(f"/v1/clips/{clip['id']}").status_code == 404
     assert not folder.exists()
+
+
+def glb_nodes(response: httpx.Response) -> set[str]:
+    assert response.content[:4] == b"glTF", response.content[:40]
+    doc = pygltflib.GLTF2.load_from_bytes(response.content)
+    return {n.name for n in doc.nodes}
+
+
+def check_motion_formats(
+    http: httpx.Client, clip_id: str, token: dict[str, str], ids: set[int], folder: Path
+) -> None:
+    """GLB (all people, and one on a rig), one person's BVH, VRMA, FBX (or 501 without
+    Blender), the refusals, the exports kept for the next request, and a clip finished by an
+    older worker (BVH zip only)."""
+    url = f"/v1/clips/{clip_id}/result"
+
+    def get(**params: Any) -> httpx.Response:
+        return http.get(url, params=params, headers=token, timeout=300)
+
+    r = get(format="glb")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "model/gltf-binary"
+    assert disposition(r) == f"{clip_id}.glb"
+    people = {int(n.split("_")[1]) for n in glb_nodes(r) if n.count("_") == 1
+              and n.startswith("person_")}  # fmt: skip
+    assert people and people <= ids
+    assert set(bone_names("mixamo")) <= glb_nodes(r)
+    assert get(format="glb").content == r.content  # kept, not built again
+    assert (folder / "export_glb_default_all.glb").is_file()
+    pid = min(people)
+    r = get(format="glb", rig="ue5", person=pid)
+    assert r.status_code == 200 and disposition(r) == f"{clip_id}_person_{pid}.glb"
+    nodes = glb_nodes(r)
+    assert f"person_{pid}" in nodes and set(bone_names("ue5")) <= nodes
+    assert not any(f"person_{other}" in nodes for other in people - {pid})
+    r = get(format="bvh", person=pid, rig="mixamo")
+    assert r.status_code == 200 and disposition(r) == f"person_{pid}.bvh"
+    assert "ROOT mixamorig:Hips" in r.text
+    r = get(format="vrma")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    assert r.content[:4] == b"glTF" and disposition(r) == f"{clip_id}.vrma"
+    r = get(format="fbx")
+    if shutil.which("blender", path="/usr/bin") or shutil.which("blender"):
+        assert r.status_code == 200, r.text
+        assert r.content[:18] == b"Kaydara FBX Binary" and disposition(r) == f"{clip_id}.fbx"
+    else:
+        assert r.status_code == 501 and "apt-get install blender python3-numpy" in r.text
+
+    for params, words in (
+        ({"format": "obj"}, "Input should be 'jsonl', 'bvh', 'glb', 'vrma' or 'fbx'"),
+        ({"format": "glb", "rig": "bones"}, "Input should be 'xnect', 'mixamo'"),
+        ({"format": "glb", "person": 999}, f"clip {clip_id}: person 999: not tracked"),
+        ({"format": "vrma", "rig": "mixamo"}, "a VRMA names VRM humanoid bones"),
+        ({"format": "jsonl", "rig": "mixamo"}, "rig and person are for the motion formats"),
+    ):
+        r = get(**params)
+        assert r.status_code == 422 and words in r.text, (params, r.text)
+    assert not list(folder.glob("*.partial"))
+
+    # A clip an older worker finished: its BVH zip, no motion file.
+    (folder / "result_motion.npz").rename(folder / "motion.npz.bak")
+    with zipfile.ZipFile(folder / "result_bvh.zip", "w") as zf:
+        zf.writestr(f"person_{pid}.bvh", "HIERARCHY\n")
+    r = get(format="bvh")
+    assert r.status_code == 200 and r.text == "HIERARCHY\n"
+    r = get(format="glb", rig="ue5")
+    assert r.status_code == 409 and "older worker" in r.json()["detail"]
+    (folder / "result_bvh.zip").unlink()
+    (folder / "motion.npz.bak").rename(folder / "result_motion.npz")
 
 
 def test_kill9_during_a_clip_job_then_restart_completes_it(
@@ -130,7 +210,7 @@ def test_kill9_during_a_clip_job_then_restart_completes_it(
         srv.stop()
     folder = data / "clips" / clip["id"]
     assert not (folder / "result.jsonl").exists(), "killed mid-job: no final result may exist"
-    assert not (folder / "result_bvh.zip").exists()
+    assert not (folder / "result_motion.npz").exists()
 
     srv2 = LiveServer(data).start()
     try:

@@ -1,10 +1,14 @@
 """Clip jobs: uploaded videos processed in the background, state in SQLite.
 
 Files of clip ``<id>`` live in ``<data_dir>/clips/<id>/``: ``input`` (the video),
-``result.jsonl`` (one FrameResult per frame) and ``result_bvh.zip`` (one BVH per person id).
-Results are written to ``*.partial`` and renamed into place before the job is marked done,
-so a result file is never half-written. On start, jobs left ``running`` by a killed worker
-go back to ``queued`` and run again from the first frame.
+``result.jsonl`` (one FrameResult per frame) and ``result_motion.npz`` (each tracked person's
+``PersonMotion``, ``export.formats.save_motions``), from which every motion format is written
+when first asked for (``export_result``: ``export_<format>_<rig>_<person>.<ext>``, kept for
+the next request). Clips finished by a worker before that kept ``result_bvh.zip`` (one BVH
+per person id) instead; it is still served as their BVH. Results are written to ``*.partial``
+and renamed into place before the job is marked done (exports: built in a ``*.partial``
+folder and renamed), so a result file is never half-written. On start, jobs left ``running``
+by a killed worker go back to ``queued`` and run again from the first frame.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from typing import IO, Any
 import cv2
 import numpy as np
 
-from xnect.files import PARTIAL, atomic_path, durable_replace
+from xnect.export.rigs import Rig
+from xnect.files import PARTIAL, durable_replace
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import PoseEstimator, StageTimings
 from xnect.security import new_token
@@ -40,7 +45,9 @@ log = logging.getLogger("xnect.clips")
 
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
-BVH_ZIP_NAME = "result_bvh.zip"
+MOTION_NAME = "result_motion.npz"
+BVH_ZIP_NAME = "result_bvh.zip"  # what clips finished before MOTION_NAME kept
+EXTENSIONS = {"bvh": "bvh", "glb": "glb", "vrma": "vrma", "fbx": "fbx"}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS clips (
@@ -191,8 +198,11 @@ class ClipStore:
             if folder.name not in known:
                 shutil.rmtree(folder, ignore_errors=True)
                 continue
-            for f in folder.glob("*" + PARTIAL):
-                f.unlink(missing_ok=True)
+            for f in folder.glob("*" + PARTIAL):  # a result's file, or an export's folder
+                if f.is_dir():
+                    shutil.rmtree(f, ignore_errors=True)
+                else:
+                    f.unlink(missing_ok=True)
         if ids:
             log.info("clip jobs re-queued after restart", extra={"clips": ids})
         return ids
@@ -309,20 +319,52 @@ class ClipStore:
         return cur.rowcount > 0
 
 
-def write_bvh_zip(history: list[list[Any]], fps: float, out: Path) -> int:
-    """One BVH per person id (Stage III's writer) zipped into `out` (written atomically).
-    Returns the number of BVH files."""
-    from xnect.tracking.bvh import write_bvh
+def write_motions(history: list[list[Any]], fps: float, out: Path) -> int:
+    """Each tracked person's motion (Stage III's TrackedPerson lists, ``people_motions``)
+    saved at `out` (atomically, synced) when anyone was tracked. Returns the number of people
+    saved."""
+    from xnect.export.formats import save_motions
+    from xnect.export.motion import people_motions
 
-    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        paths = list(write_bvh(history, fps, Path(tmp)).values())
-        with (
-            atomic_path(out, durable=True) as part,
-            zipfile.ZipFile(part, "w", compression=zipfile.ZIP_DEFLATED) as zf,
-        ):
-            for p in sorted(paths):
-                zf.write(p, arcname=Path(p).name)
-        return len(paths)
+    motions = people_motions(history, fps)
+    if motions:
+        save_motions(motions, out, durable=True)
+    return len(motions)
+
+
+def export_name(fmt: str, rig: str | None, person: int | None, people: int) -> str:
+    """The file an export is kept in: ``export_<fmt>_<rig>_<person>.<ext>`` (``default``,
+    ``all`` where not chosen); a BVH of several people is a zip."""
+    ext = "zip" if fmt == "bvh" and person is None and people > 1 else EXTENSIONS[fmt]
+    return f"export_{fmt}_{rig or 'default'}_{'all' if person is None else person}.{ext}"
+
+
+def export_result(folder: Path, fmt: str, rig: Rig | None, person: int | None) -> tuple[Path, str]:
+    """A finished clip's motion as ``fmt`` (``export.formats.write_motion``: BVH one file
+    when one person is given or tracked, else a zip with index.json), built from its
+    ``MOTION_NAME`` the first time and kept in the folder. Returns the file and the name to
+    download it as (``person_<id>.bvh``, ``<clip>_bvh.zip``, ``<clip>[_person_<id>].glb``…).
+    ExportError (one line) when it cannot be written (an unknown person, FBX without
+    Blender, ...)."""
+    from xnect.export.formats import load_motions, select_people, write_motion
+
+    motions = load_motions(folder / MOTION_NAME)
+    chosen = select_people(motions, person)
+    name = export_name(fmt, rig, person, len(chosen))
+    path = folder / name
+    if not path.is_file():
+        build = Path(tempfile.mkdtemp(prefix="export_", suffix=PARTIAL, dir=folder))
+        try:  # concurrent requests each build in a folder of their own; the last rename wins
+            write_motion(fmt, motions, build / name, rig=rig, person=person)
+            (build / name).replace(path)
+        finally:
+            shutil.rmtree(build, ignore_errors=True)
+    clip, ext = folder.name, path.suffix[1:]
+    if ext == "zip":
+        return path, f"{clip}_bvh.zip"
+    if fmt == "bvh":
+        return path, f"person_{chosen[0].id}.bvh"
+    return path, f"{clip}.{ext}" if person is None else f"{clip}_person_{person}.{ext}"
 
 
 @dataclass
@@ -481,7 +523,7 @@ class ClipRunner:
         run.cap.release()
         self.current = None
         if any(run.history):
-            write_bvh_zip(run.history, run.fps, folder / BVH_ZIP_NAME)
+            write_motions(run.history, run.fps, folder / MOTION_NAME)
         durable_replace(folder / (JSONL_NAME + PARTIAL), folder / JSONL_NAME)
         self.store.finish(run.row.id, run.index, self._fps(run), len(run.ids))
         log.info(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import shutil
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.responses import FileResponse
@@ -14,6 +14,8 @@ from starlette.requests import HTTPConnection
 from xnect.api.body import limited_chunks, refuse_declared
 from xnect.api.deps import CLIP_TOKEN_HEADER, ApiKey, ServicesDep, token_of
 from xnect.api.services import Services
+from xnect.export.formats import MEDIA_TYPES, ExportError, Format, fbx_available
+from xnect.export.rigs import Rig
 from xnect.files import PARTIAL, disk_full
 from xnect.security import same_secret
 from xnect.wire import (
@@ -30,9 +32,11 @@ from xnect.worker.clips import (
     BVH_ZIP_NAME,
     INPUT_NAME,
     JSONL_NAME,
+    MOTION_NAME,
     ClipError,
     ClipRow,
     bvh_payload,
+    export_result,
     probe_video,
 )
 
@@ -210,24 +214,29 @@ def get_clip(
     responses={
         **ERRORS,
         200: {
-            "description": "JSON lines (one FrameResult per frame), or BVH: the one person's "
-            "BVH file, or a zip of person_<id>.bvh",
-            "content": {
-                "application/x-ndjson": {},
-                "application/octet-stream": {},
-                "application/zip": {},
-            },
+            "description": "jsonl: JSON lines (one FrameResult per frame); bvh: the one "
+            "person's BVH, or a zip of person_<id>.bvh and index.json; glb: every person's "
+            "animated armature (or the one given); vrma: one person's VRM animation; fbx: the "
+            "GLB through Blender's FBX exporter",
+            "content": {t: {} for t in sorted(set(MEDIA_TYPES.values()))},
         },
-        409: {"model": ErrorBody, "description": "not done yet, failed, or no BVH to give"},
+        409: {"model": ErrorBody, "description": "not done yet, failed, or nobody tracked"},
+        422: {"model": ErrorBody, "description": "an unknown person, or a rig where it has none"},
+        500: {"model": ErrorBody, "description": "Blender failed to write the FBX"},
+        501: {"model": ErrorBody, "description": "FBX asked of a worker without Blender"},
     },
 )
 def clip_result(
     clip_id: Annotated[str, Path(max_length=64)],
     request: Request,
     services: ServicesDep,
-    format: Literal["jsonl", "bvh"] = "jsonl",
+    format: Format = "jsonl",
+    rig: Annotated[
+        Rig | None, Query(description="bone names (bvh: xnect, glb/fbx: mixamo by default)")
+    ] = None,
+    person: Annotated[int | None, Query(ge=0, description="that person's id only")] = None,
 ) -> Response:
-    """The motion of a finished clip (needs the clip token)."""
+    """The motion of a finished clip (needs the clip token), in ``format``."""
     row = _owned_row(request, services, clip_id)
     if row.state != "done":
         detail = f"clip {clip_id} is {row.state}"
@@ -238,21 +247,59 @@ def clip_result(
         raise HTTPException(status.HTTP_409_CONFLICT, detail)
     folder = services.clips.folder(clip_id)
     if format == "jsonl":
+        if rig is not None or person is not None:
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                "format jsonl: every person of every frame; rig and person are for the "
+                "motion formats (bvh, glb, vrma, fbx)",
+            )
         return FileResponse(
-            folder / JSONL_NAME, media_type="application/x-ndjson", filename=f"{clip_id}.jsonl"
+            folder / JSONL_NAME, media_type=MEDIA_TYPES["jsonl"], filename=f"{clip_id}.jsonl"
         )
-    zpath = folder / BVH_ZIP_NAME
-    if not zpath.exists():
-        why = "no person was tracked"
-        if not SessionOptions.model_validate_json(row.options).tracking:
-            why = "processed with tracking=false: no Stage III joint rotations"
-        elif services.tracker_kind != "stage3":
-            why = "this worker runs without Stage III (no joint rotations)"
-        raise HTTPException(status.HTTP_409_CONFLICT, f"clip {clip_id}: no BVH ({why})")
-    body, media, name = bvh_payload(zpath)
-    return Response(
-        body, media_type=media, headers={"Content-Disposition": f'attachment; filename="{name}"'}
-    )
+    if not (folder / MOTION_NAME).is_file():
+        return _without_motion(services, row, format, rig, person)
+    if format == "fbx" and (problem := fbx_available()) is not None:
+        raise HTTPException(status.HTTP_501_NOT_IMPLEMENTED, f"clip {clip_id}: {problem}")
+    from xnect.export.fbx import BlenderMissingError, FbxError
+
+    try:
+        path, name = export_result(folder, format, rig, person)
+    except BlenderMissingError as exc:
+        raise HTTPException(status.HTTP_501_NOT_IMPLEMENTED, f"clip {clip_id}: {exc}") from exc
+    except FbxError as exc:
+        raise HTTPException(status.HTTP_500_INTERNAL_SERVER_ERROR, str(exc)) from exc
+    except ExportError as exc:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {clip_id}: {exc}"
+        ) from exc
+    kind = "zip" if path.suffix == ".zip" else format
+    return FileResponse(path, media_type=MEDIA_TYPES[kind], filename=name)
+
+
+def _without_motion(
+    services: Services, row: ClipRow, format: str, rig: Rig | None, person: int | None
+) -> Response:
+    """A finished clip without its people's motion: nobody was tracked (409 saying why), or
+    a worker before the motion formats finished it, keeping only its BVH zip."""
+    zpath = services.clips.folder(row.id) / BVH_ZIP_NAME
+    if zpath.is_file():
+        if format != "bvh" or rig not in (None, "xnect") or person is not None:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"clip {row.id}: processed by an older worker, which kept its BVH only "
+                "(rig xnect, every person); upload the clip again for other formats",
+            )
+        body, media, name = bvh_payload(zpath)
+        return Response(
+            body, media_type=media,
+            headers={"Content-Disposition": f'attachment; filename="{name}"'},
+        )  # fmt: skip
+    why = "no person was tracked"
+    if not SessionOptions.model_validate_json(row.options).tracking:
+        why = "processed with tracking=false: no Stage III joint rotations"
+    elif services.tracker_kind != "stage3":
+        why = "this worker runs without Stage III (no joint rotations)"
+    raise HTTPException(status.HTTP_409_CONFLICT, f"clip {row.id}: no {format.upper()} ({why})")
 
 
 @router.delete(
