@@ -4,7 +4,8 @@ $XNECT_API_KEY) when the server asks for one.
 
   xnect-client stream --camera 0 --vmc 127.0.0.1:39539     webcam to a game engine (VMC)
   xnect-client stream --video clip.mp4 --out results.jsonl
-  xnect-client upload clip.mp4 --out motion.bvh               a clip to BVH (or .jsonl)
+  xnect-client upload clip.mp4 --out motion.glb               a clip's motion: .glb, .fbx,
+                                                               .vrma, .bvh, .zip or .jsonl
   xnect-client subscribe SESSION_ID --record session.jsonl    results from the zenoh bus
   xnect-client people SESSION_ID --token TOKEN                 ids, time seen, root positions
   xnect-client vmc SESSION_ID --to 127.0.0.1:39539            a running session to VMC
@@ -29,6 +30,7 @@ from xnect_client.errors import (
     StreamFrameError,
     XnectError,
 )
+from xnect_client.formats import RIGS, SUFFIXES, format_of
 from xnect_client.models import FrameResult, StreamError
 
 
@@ -195,6 +197,13 @@ def cmd_upload(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     out = Path(args.out) if args.out else Path(args.file).with_suffix(".jsonl")
+    fmt = format_of(out)  # an unknown suffix: one line, exit 2, nothing uploaded
+    if fmt == "jsonl" and (args.rig is not None or args.person is not None):
+        motion = ", ".join(s for s, f in SUFFIXES.items() if f != "jsonl")
+        raise ValueError(
+            f"--out {out}: JSON lines hold every person on our skeleton; --rig and --person "
+            f"are for the motion files ({motion})"
+        )
     intrinsics = _parse_floats(args.intrinsics, 4, "--intrinsics")
     ground = None
     if args.ground_plane is not None:
@@ -223,7 +232,8 @@ def cmd_upload(args: argparse.Namespace) -> int:
                 bar.update(c.frames_done - bar.n)
 
             final = client.wait_clip(clip.id, timeout=args.timeout, progress=on_clip)
-        paths = client.download_clip(clip.id, clip.token, out)
+        paths = client.download_clip(clip.id, clip.token, out, fmt, rig=args.rig,
+                                     person=args.person)  # fmt: skip
     _log(
         f"{final.frames_done} frames, {final.people} people"
         + (f", {final.fps:.1f} fps" if final.fps else "")
@@ -377,7 +387,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("upload", parents=[common], help="upload a clip, wait, download its motion")
     p.add_argument("file")
-    p.add_argument("--out", default=None, help="motion.bvh or motion.jsonl (default FILE.jsonl)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="the motion file; its suffix names the format: .glb (animated armatures), .fbx "
+        "(through the worker's Blender), .vrma (one person, VRM), .bvh (one file per person), "
+        ".zip (the BVH files), .jsonl (every frame's result; the default: FILE.jsonl)",
+    )
+    p.add_argument(
+        "--rig",
+        choices=RIGS,
+        default=None,
+        help="bone names of .bvh/.zip (default xnect), .glb/.fbx (default mixamo)",
+    )
+    p.add_argument(
+        "--person",
+        type=int,
+        default=None,
+        help="that person's id only (.vrma: default the one seen longest)",
+    )
     p.add_argument("--fov", type=float, default=None)
     p.add_argument("--intrinsics", default=None)
     p.add_argument(

@@ -20,6 +20,7 @@ from urllib.parse import urlencode
 import httpx
 
 from xnect_client.errors import ServerUnreachableError, XnectError, raise_for_status
+from xnect_client.formats import format_of
 from xnect_client.models import (
     CameraIn,
     ClipCreated,
@@ -289,30 +290,59 @@ class Client:
                 raise TimeoutError(f"clip {clip_id} is {clip.state} after {timeout} s")
             time.sleep(poll_s)
 
-    def clip_result(self, clip_id: str, token: str | None, format: str = "jsonl") -> httpx.Response:
+    def clip_result(
+        self, clip_id: str, token: str | None, format: str = "jsonl", *,
+        rig: str | None = None, person: int | None = None,
+    ) -> httpx.Response:  # fmt: skip
+        """A finished clip's result in ``format`` (``xnect_client.formats.FORMATS``), on
+        ``rig``'s bone names, of ``person`` only, as the server answers it."""
         headers = {"X-Clip-Token": token} if token else {}
-        return self._request("GET", f"/v1/clips/{clip_id}/result", params={"format": format},
-                             headers=headers, timeout=300.0)  # fmt: skip
+        params: dict[str, Any] = {"format": format}
+        if rig is not None:
+            params["rig"] = rig
+        if person is not None:
+            params["person"] = person
+        return self._request("GET", f"/v1/clips/{clip_id}/result", params=params,
+                             headers=headers, timeout=600.0)  # fmt: skip
 
     def download_clip(
-        self, clip_id: str, token: str | None, out: str | Path, format: str | None = None
-    ) -> list[Path]:
-        """Save a finished clip's motion: JSON lines, or BVH (one file per person: with several
-        people, `out`'s stem gets a `_person_<id>` suffix; a `.zip` `out` keeps the zip).
-        The format follows `out`'s suffix unless given. Written atomically."""
+        self, clip_id: str, token: str | None, out: str | Path, format: str | None = None, *,
+        rig: str | None = None, person: int | None = None,
+    ) -> list[Path]:  # fmt: skip
+        """Save a finished clip's motion in the format `out`'s suffix names (unless given;
+        ``xnect_client.formats``: .jsonl, .bvh, .zip, .glb, .vrma, .fbx), on `rig`'s bone
+        names, of `person` only. BVH: one file per person (with several people, `out`'s stem
+        gets a `_person_<id>` suffix); a `.zip` `out` is always a zip (of person_<id>.bvh and,
+        from the server, index.json). Written atomically; ValueError for an unknown suffix,
+        before asking anything."""
         out = Path(out)
-        fmt = format or ("bvh" if out.suffix.lower() in (".bvh", ".zip") else "jsonl")
-        response = self.clip_result(clip_id, token, fmt)
+        fmt = format or format_of(out)
+        response = self.clip_result(clip_id, token, fmt, rig=rig, person=person)
         body = response.content
         is_zip = response.headers.get("content-type", "").startswith("application/zip")
-        if not is_zip or out.suffix.lower() == ".zip":
+        zip_out = out.suffix.lower() == ".zip"
+        if is_zip == zip_out or fmt != "bvh":
             return [_write_atomic(out, body)]
+        if zip_out:  # one person's BVH, asked for as a zip
+            name = _disposition_name(response) or "person.bvh"
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+                z.writestr(name, body)
+            return [_write_atomic(out, buf.getvalue())]
         written = []
         with zipfile.ZipFile(io.BytesIO(body)) as z:
-            for name in sorted(z.namelist()):
+            for name in sorted(n for n in z.namelist() if n.endswith(".bvh")):
                 target = out.with_name(f"{out.stem}_{Path(name).stem}{out.suffix or '.bvh'}")
                 written.append(_write_atomic(target, z.read(name)))
         return written
+
+
+def _disposition_name(response: httpx.Response) -> str | None:
+    """The file name of a ``Content-Disposition: attachment; filename="..."`` answer."""
+    value = response.headers.get("content-disposition", "")
+    if "filename=" not in value:
+        return None
+    return Path(value.split("filename=", 1)[1].split(";")[0].strip().strip('"')).name or None
 
 
 def _write_atomic(path: Path, data: bytes) -> Path:
