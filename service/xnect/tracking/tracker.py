@@ -212,6 +212,8 @@ class TrackedPerson:
     root_state: 2 tracked, 1 uncertain (the filtered floor position's standard deviation
     exceeds ``RootFilterOptions.uncertain_m`` or the measurement was rejected). root_sd:
     that standard deviation, metres.
+    contacts: (2,) probability that the left / right foot is planted; contact_state: (2,) int
+    0 free, 1 swing, 2 planted (``contacts.FootLock``; zeros before it runs).
     """
 
     id: int
@@ -231,12 +233,15 @@ class TrackedPerson:
     world_root_rotation: np.ndarray = field(default_factory=lambda: np.array([0.0, 0, 0, 1]))
     root_state: int = _ROOT_TRACKED
     root_sd: float = 0.0
+    contacts: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    contact_state: np.ndarray = field(default_factory=lambda: np.zeros(2, np.int64))
 
     def __post_init__(self) -> None:
         got = (self.joints_3d.shape, self.joints_2d.shape, self.confidence.shape,
                self.rotations.shape, self.root_position.shape, self.dofs.shape,
                self.tracking_state.shape, self.bone_offsets.shape, self.world_joints.shape,
-               self.world_root_position.shape, self.world_root_rotation.shape)  # fmt: skip
+               self.world_root_position.shape, self.world_root_rotation.shape,
+               self.contacts.shape, self.contact_state.shape)  # fmt: skip
         if got != tuple(_PERSON_SHAPES.values()):  # one comparison: the tracker makes many
             for (name, shape), g in zip(_PERSON_SHAPES.items(), got, strict=True):
                 if g != shape:
@@ -248,7 +253,7 @@ _PERSON_SHAPES = {
     "joints_3d": (_J, 3), "joints_2d": (_J, 2), "confidence": (_J,), "rotations": (_J, 4),
     "root_position": (3,), "dofs": (NUM_DOFS,), "tracking_state": (_J,),
     "bone_offsets": (_J, 3), "world_joints": (_J, 3), "world_root_position": (3,),
-    "world_root_rotation": (4,),
+    "world_root_rotation": (4,), "contacts": (2,), "contact_state": (2,),
 }  # fmt: skip
 
 
