@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import shutil
+from pathlib import Path as FilePath
 from typing import Annotated
 
+import cv2
+import numpy as np
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from fastapi.responses import FileResponse
 from pydantic import ValidationError
@@ -17,6 +20,7 @@ from xnect.api.services import Services
 from xnect.export.formats import MEDIA_TYPES, ExportError, Format, fbx_available
 from xnect.export.rigs import Rig
 from xnect.files import PARTIAL, disk_full
+from xnect.media import preview_jpeg
 from xnect.security import same_secret
 from xnect.wire import (
     CameraIn,
@@ -312,3 +316,102 @@ def delete_clip(
     _owned_row(request, services, clip_id)
     services.clips.delete(clip_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+def video_media_type(head: bytes) -> str:
+    """The Content-Type of a video from its first bytes (at least 64 for WebM): its container,
+    as the upload is stored without its name's suffix; ``application/octet-stream`` when none
+    is recognised."""
+    if head[:4] == b"RIFF" and head[8:12] == b"AVI ":
+        return "video/x-msvideo"
+    if head[4:8] == b"ftyp":
+        return "video/quicktime" if head[8:12] == b"qt  " else "video/mp4"
+    if head[:4] == b"\x1a\x45\xdf\xa3":  # EBML: Matroska, or WebM (its DocType says which)
+        return "video/webm" if b"webm" in head[:64] else "video/x-matroska"
+    if head[:4] == b"OggS":
+        return "video/ogg"
+    return "application/octet-stream"
+
+
+def _input_video(services: Services, row: ClipRow) -> FilePath:
+    path = services.clips.folder(row.id) / INPUT_NAME
+    if not path.is_file():  # deleted under us
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"clip {row.id!r} not found")
+    return path
+
+
+@router.get(
+    "/{clip_id}/video",
+    response_class=FileResponse,
+    responses={
+        **ERRORS,
+        200: {"description": "the uploaded video as stored", "content": {"video/*": {}}},
+        206: {"description": "the byte range asked for (Range: bytes=…)"},
+        416: {"description": "a range outside the file"},
+    },
+)
+def clip_video(
+    clip_id: Annotated[str, Path(max_length=64)], request: Request, services: ServicesDep
+) -> FileResponse:
+    """The clip's uploaded video as stored (needs the clip token), its Content-Type from its
+    container; HTTP Range requests are answered 206, so a ``<video>`` can seek."""
+    row = _owned_row(request, services, clip_id)
+    path = _input_video(services, row)
+    with path.open("rb") as fh:
+        media = video_media_type(fh.read(64))
+    return FileResponse(
+        path, media_type=media, filename=row.filename or f"{clip_id}_video",
+        content_disposition_type="inline", headers={"Cache-Control": "private, no-cache"},
+    )  # fmt: skip
+
+
+def video_frame(path: FilePath, index: int) -> np.ndarray | None:
+    """Frame ``index`` (0-based) of the video at ``path``, (H, W, 3) uint8 BGR, decoded by
+    OpenCV after seeking there (CAP_PROP_POS_FRAMES); None past its last frame."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            return None
+        if index > 0:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, image = cap.read()
+        return image if ok and image is not None else None
+    finally:
+        cap.release()
+
+
+@router.get(
+    "/{clip_id}/frame/{index}.jpg",
+    response_class=Response,
+    responses={
+        **ERRORS,
+        200: {"content": {"image/jpeg": {}}, "description": "the clip's frame `index`"},
+        404: {"model": ErrorBody, "description": "unknown clip, or no such frame"},
+    },
+)
+def clip_frame(
+    clip_id: Annotated[str, Path(max_length=64)],
+    index: Annotated[int, Path(ge=0, description="the frame, from 0 (a result's `frame`)")],
+    request: Request,
+    services: ServicesDep,
+    width: Annotated[int, Query(ge=16, le=3840, description="widest JPEG, pixels")] = 480,
+) -> Response:
+    """Frame `index` of the clip's video as a JPEG of at most `width` px (needs the clip
+    token): the clip page's picture where the browser cannot play the video itself (AVI,
+    MPEG-4 Part 2). `X-Xnect-Frame`: the frame."""
+    row = _owned_row(request, services, clip_id)
+    path = _input_video(services, row)
+    if row.frames_total is not None and index >= row.frames_total:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"clip {clip_id}: frame {index}: expected 0 … {row.frames_total - 1}",
+        )
+    image = video_frame(path, index)
+    if image is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"clip {clip_id}: frame {index} cannot be read"
+        )
+    return Response(
+        preview_jpeg(image, width), media_type="image/jpeg",
+        headers={"Cache-Control": "private, max-age=3600", "X-Xnect-Frame": str(index)},
+    )  # fmt: skip
