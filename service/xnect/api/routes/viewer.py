@@ -1,5 +1,6 @@
-"""The live viewer: a static page at `/viewer` (three.js vendored, no CDN) that lists sessions
-and draws one session's results, read over its WebSocket in JSON mode."""
+"""The viewer: static pages (three.js vendored, no CDN). `/viewer` lists sessions and draws one
+session's results, read over its WebSocket in JSON mode; `/viewer/clip?clip=ID` plays an
+uploaded clip's GLB beside its video, on one timeline."""
 
 from __future__ import annotations
 
@@ -40,6 +41,12 @@ def viewer_page() -> FileResponse:
 def viewer_slash(request: Request) -> RedirectResponse:
     query = f"?{request.url.query}" if request.url.query else ""
     return RedirectResponse("/viewer" + query, status_code=status.HTTP_308_PERMANENT_REDIRECT)
+
+
+@router.get("/viewer/clip")
+def clip_page() -> FileResponse:
+    return FileResponse(VIEWER_DIR / "clip.html", media_type=MEDIA_TYPES[".html"],
+                        headers={"Cache-Control": "no-cache"})  # fmt: skip
 
 
 @router.get("/viewer/{name:path}")
