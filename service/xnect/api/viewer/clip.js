@@ -416,6 +416,7 @@ async function open() {
     fps = info.video_fps > 0 ? info.video_fps : 30;
     say(`loading clip ${id}…`);
     await loadModel(id, token);
+    if (run !== openRun) return; // another clip was opened meanwhile
     mode = await pictureMode(id, token);
     if (run !== openRun) return;
     seek.max = String(Math.max(frameCount - 1, 0));
