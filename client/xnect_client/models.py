@@ -16,6 +16,14 @@ class _Wire(BaseModel):
     model_config = ConfigDict(extra="ignore")
 
 
+class FootContact(_Wire):
+    """One foot's contact with the floor."""
+
+    foot: Literal["left", "right"]
+    state: Literal["planted", "swing", "free"]
+    probability: float = 0.0
+
+
 class PersonResult(_Wire):
     """One person in one frame; joint lists are in the skeleton's joint order (J joints)."""
 
@@ -40,6 +48,9 @@ class PersonResult(_Wire):
     )
     root_state: int | None = Field(None, description="2 tracked, 1 uncertain")
     root_sd_m: float | None = None
+    contacts: list[FootContact] | None = Field(
+        None, description="left and right foot: state planted / swing / free, probability"
+    )
 
     def joints_3d_array(self) -> np.ndarray:
         """(J, 3) float64 metres."""
@@ -126,6 +137,7 @@ class SessionOptions(_Wire):
     filter_beta: float | None = None
     proposal_whole_every: int | None = None
     proposal_sweep_frames: int | None = None
+    foot_lock: Literal["auto", "off"] | None = None
 
 
 class SessionCreate(_Wire):

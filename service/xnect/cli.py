@@ -41,6 +41,8 @@ def _cmd_train_distill(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from xnect.export.formats import FORMATS
+    from xnect.export.rigs import DEFAULT_RIG, RIGS
     from xnect.pipeline.types import PRECISIONS
 
     parser = argparse.ArgumentParser(prog="xnect", description=__doc__)
@@ -78,15 +80,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output file (default: stdout)")
     p.add_argument(
         "--format",
-        choices=["jsonl", "bvh"],
-        default="jsonl",
-        help="jsonl: --out FILE.jsonl (or stdout); bvh: --out FOLDER",
+        choices=list(FORMATS),
+        default=None,
+        help="default: from --out's suffix (.jsonl/.json/.ndjson JSON lines, .glb, .vrma, "
+        ".fbx, .bvh, .zip or a folder of BVH files; no --out: JSON lines on stdout)",
+    )
+    p.add_argument(
+        "--rig",
+        choices=list(RIGS),
+        default=None,
+        help=f"bone names of the armature (default: {DEFAULT_RIG} for GLB and FBX, xnect for "
+        "BVH; a VRMA has VRM's)",
+    )
+    p.add_argument("--person", type=int, default=None, help="only this person id (VRMA: the "
+                   "person seen longest unless given)")  # fmt: skip
+    p.add_argument(
+        "--character",
+        default=None,
+        metavar="AVATAR.glb|.vrm",
+        help="write this humanoid character (GLB or VRM) with the motion on its own bones",
+    )
+    p.add_argument("--bone-map", default=None, metavar="MAP.json",
+                   help="--character: JSON of humanoid bone (or xnect joint) → its bone name, "
+                   "for bones not found by their names")  # fmt: skip
+    p.add_argument(
+        "--foot-lock",
+        choices=["auto", "off"],
+        default=None,
+        help="auto: planted feet stay where they planted, the legs reaching them; off: the "
+        "motion as fitted, contacts reported only (default: $XNECT_FOOT_LOCK, auto)",
     )
     p.add_argument(
         "--min-seconds",
         type=float,
         default=0.0,
-        help="bvh: only people seen for at least this long",
+        help="animation files: only people seen for at least this long",
     )
     p.add_argument(
         "--frame",

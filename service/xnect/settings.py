@@ -9,7 +9,7 @@ from __future__ import annotations
 import ipaddress
 import uuid
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import platformdirs
 from pydantic import Field, field_validator, model_validator
@@ -118,6 +118,9 @@ class Settings(BaseSettings):
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections close after, s")
     max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024, description="largest upload, bytes")
     clip_batch: int = Field(4, ge=1, description="clip frames per step between live batches")
+    foot_lock: Literal["auto", "off"] = Field(
+        "auto", description="planted feet held and legs solved to reach them (auto), or off"
+    )
     proposal_whole_every: int = Field(
         3, ge=1, description="frames between whole-frame person proposals of a tracked stream"
     )

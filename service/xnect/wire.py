@@ -16,6 +16,18 @@ from xnect.pipeline.types import FramePoses
 from xnect.security import MAX_INT64
 
 
+class FootContact(BaseModel):
+    """One foot's contact with the floor (Stage III's foot lock)."""
+
+    foot: Literal["left", "right"]
+    state: Literal["planted", "swing", "free"] = Field(
+        ..., description="planted: held where it planted; swing: stepping; free: as fitted"
+    )
+    probability: float = Field(
+        ..., description="in [0, 1], from the fitted sole's height above the floor and speed"
+    )
+
+
 class PersonResult(BaseModel):
     """One person in one frame. Joint lists are in the skeleton's joint order."""
 
@@ -56,6 +68,9 @@ class PersonResult(BaseModel):
     )
     root_sd_m: float | None = Field(
         default=None, description="standard deviation of the root's floor position, metres"
+    )
+    contacts: list[FootContact] | None = Field(
+        default=None, description="left and right foot: planted, swing or free, and how likely"
     )
 
 
@@ -265,6 +280,12 @@ class SessionOptions(BaseModel):
         default=None, ge=0, le=10000,
         description="frames over which the native-scale tiles are swept (0: no sweep)",
     )  # fmt: skip
+    foot_lock: Literal["auto", "off"] | None = Field(
+        default=None,
+        description="planted feet held where they planted, the legs solved to reach them "
+        "(auto), or the motion as fitted with contacts reported only (off); default: the "
+        "worker's (XNECT_FOOT_LOCK, auto)",
+    )
 
 
 class SessionCreate(BaseModel):

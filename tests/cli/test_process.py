@@ -298,10 +298,10 @@ def test_bvh_index_lines_people_up_and_min_seconds_filters(
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (("--out", "motion.fbx"), "unknown output format '.fbx'"),
-        (("--out", "motion"), "unknown output format '(no extension)'"),
-        (("--out", "motion.bvh"), "--format bvh --out FOLDER"),
-        (("--format", "bvh", "--out", "motion.bvh"), "give a folder name"),
+        (("--out", "motion.fbz"), "unknown suffix '.fbz'"),
+        (("--out", "motion.txt"), "unknown suffix '.txt'"),
+        (("--format", "glb", "--out", "motion.fbx"), "--format glb --out"),
+        (("--format", "vrma"), "--format vrma writes a file: give --out"),
     ],
 )
 def test_unknown_output_formats_are_refused(

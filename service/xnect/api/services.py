@@ -6,6 +6,7 @@ together, and holds the frame-intake logic shared by HTTP, WebSocket and zenoh.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -88,8 +89,9 @@ class Services:
         store.recover()
 
         schedule = ScheduleOptions.from_settings(settings)
+        trackers = functools.partial(make_tracker, foot_lock=settings.foot_lock)
         runner = ClipRunner(
-            store, make_tracker, metrics, settings.clip_batch, settings.default_fov_deg,
+            store, trackers, metrics, settings.clip_batch, settings.default_fov_deg,
             make_stream=lambda options: person_stream(schedule, options),
         )  # fmt: skip
         loop = InferenceLoop(
@@ -116,7 +118,8 @@ class Services:
         cam = body.camera
         self.limits.check_size(cam.width, cam.height)
         camera = resolve_camera(cam, self.settings.default_fov_deg)
-        tracker = make_tracker(camera, body.ground_plane, body.options)
+        tracker = make_tracker(camera, body.ground_plane, body.options,
+                               foot_lock=self.settings.foot_lock)  # fmt: skip
         stream = person_stream(ScheduleOptions.from_settings(self.settings), body.options)
         session = self.registry.create(camera, body.ground_plane, body.options, tracker, stream)
         if self.bus is not None:

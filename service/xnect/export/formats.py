@@ -24,13 +24,15 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from xnect.export.motion import PersonMotion
 from xnect.export.rigs import DEFAULT_RIG, Rig
 from xnect.files import atomic_path
+
+if TYPE_CHECKING:  # (the motion module imports Stage III: the CLI's parser reads FORMATS)
+    from xnect.export.motion import PersonMotion
 
 Format = Literal["jsonl", "bvh", "glb", "vrma", "fbx"]
 FORMATS: tuple[Format, ...] = ("jsonl", "bvh", "glb", "vrma", "fbx")
@@ -213,6 +215,8 @@ def save_motions(motions: Sequence[PersonMotion], path: Path, durable: bool = Fa
 
 def load_motions(path: Path) -> list[PersonMotion]:
     """``save_motions``' file → the motions (each checks its shapes)."""
+    from xnect.export.motion import PersonMotion
+
     with np.load(path, allow_pickle=False) as z:
         out = []
         for k in range(int(z["count"])):

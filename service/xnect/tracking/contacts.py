@@ -100,6 +100,9 @@ class FootLockOptions:
     swing_lift: float = 0.1
     reach: float = 0.995
     max_drop: float = 0.12
+    sink_s: float = 0.1
+    float_height: float = 0.12
+    float_s: float = 0.3
     drop_s: float = 0.1
     height_sigma: float = 0.05
     speed_sigma: float = 1.0
@@ -172,7 +175,12 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def two_bone_ik(
-    hip: np.ndarray, hinge: np.ndarray, target: np.ndarray, thigh: np.ndarray, shin: np.ndarray
+    hip: np.ndarray,
+    hinge: np.ndarray,
+    target: np.ndarray,
+    thigh: np.ndarray,
+    shin: np.ndarray,
+    heading: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Legs (F) with hips, the knees' fitted hinge axes (unit) and ankle targets (F, 3) and
     thigh and shin lengths (F,) metres → the thigh's frame (F, 3, 3) (columns: the knee's
@@ -183,11 +191,22 @@ def two_bone_ik(
     The hinge axis stays as near the fitted one as it can while perpendicular to hip → target
     (the knee keeps pointing where it did: no twist is invented); in the plane it spans, the
     hip's and the knee's angles follow from the law of cosines, the knee bending forward (the
-    shin toward the thigh frame's +z, as θ's knee angle does)."""
+    shin toward the thigh frame's +z, as θ's knee angle does). heading (F, 3) (NaN rows: none):
+    a planted foot's direction over the floor; the leg's plane then holds it and the leg's
+    line (the hinge ⊥ both, on the fitted hinge's side), so the ankle's two angles (no yaw of
+    their own) can point the foot along it."""
     to_t = target - hip
     e = _unit(to_t)
     d = np.clip(np.linalg.norm(to_t, axis=-1), np.abs(thigh - shin) + 1e-4, thigh + shin - 1e-6)
     ex = hinge - np.sum(hinge * e, -1, keepdims=True) * e
+    if heading is not None:
+        along = np.isfinite(heading[:, 0])
+        if along.any():
+            cross = np.cross(e[along], heading[along])
+            sign = np.sign(np.sum(cross * hinge[along], -1, keepdims=True) + 1e-12)
+            ok = np.linalg.norm(cross, axis=-1) > 1e-6
+            rows = np.flatnonzero(along)[ok]
+            ex[rows] = (cross * sign)[ok]
     bad = np.linalg.norm(ex, axis=-1) < 1e-6  # a hinge along the leg: any perpendicular
     if bad.any():
         ex[bad] = np.cross(e[bad], np.array([0.0, 0.0, 1.0]))
@@ -233,8 +252,11 @@ def aim_ankle(direction: np.ndarray) -> np.ndarray:
 @dataclass
 class _Feet:
     """One track's feet: state (2,) int, anchors of the ankle and toe (2, 3) world, the swing's
-    start (2, 3) and progress (2,), the fitted ankles last frame relative to the root (2, 3), the pelvis's drop (m),
-    the root's re-placement offset (3,) m, the last root (3,), its time (µs)."""
+    start (2, 3) and progress (2,), the fitted ankles last frame relative to the root (2, 3),
+    the ankles and toes shown last frame (2, 2, 3), the knees' hinge axes at planting (2, 3)
+    world, the root's velocity over the floor (3,) m/s (smoothed), the pelvis's drop and the
+    body's vertical correction (m), the person's foot length (m), the root's re-placement
+    offset (3,) m, the last root (3,), its time (µs)."""
 
     state: np.ndarray = field(default_factory=lambda: np.full(2, FREE, np.int64))
     anchor: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
@@ -247,6 +269,8 @@ class _Feet:
     hinge: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     drop: float = 0.0
+    lift: float = 0.0
+    toe_length: float = 0.15
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     last_root: np.ndarray | None = None
     last_us: int = 0
@@ -278,15 +302,18 @@ class FootLock:
         if not people:
             return people
         states = [self._feet.setdefault(p.id, _Feet()) for p in people]
+        for p, s in zip(people, states, strict=True):
+            s.toe_length = toe_length(p)
         dt = np.array([(t_us - s.last_us) * 1e-6 if s.last_fit is not None else 0.0
                        for s in states])  # fmt: skip
         world = np.stack([p.world_joints for p in people]).astype(np.float64)  # (P, J, 3)
-        size = np.array([_size(p) for p in people])
+        size = np.array([size_of(p) for p in people])
         if not floor_known:
             soles = np.minimum(world[:, ANKLE, 1] - ANKLE_HEIGHT * size[:, None],
                                world[:, TOE, 1] - TOE_HEIGHT * size[:, None])  # fmt: skip
             world[..., 1] -= soles.min(axis=1)[:, None]
         world = self._settle_roots(people, states, world, dt, t_us)
+        world = self._ground(states, world, size, dt)
         ankles, toes = world[:, ANKLE], world[:, TOE]  # (P, 2, 3)
         size2 = np.repeat(size, 2)
         height = sole_heights(ankles.reshape(-1, 3), toes.reshape(-1, 3), size2).reshape(-1, 2)
@@ -310,7 +337,7 @@ class FootLock:
             s.last_fit = ankles[i] - world[i, :1]
             s.last_out = np.stack([world_out[i, ANKLE], world_out[i, TOE]])
             s.last_us = t_us
-            out.append(_with_pose(p, world_out[i], None if theta is None else theta[i], plane,
+            out.append(with_pose(p, world_out[i], None if theta is None else theta[i], plane,
                                   prob[i], s.state.copy()))  # fmt: skip
         return out
 
@@ -343,6 +370,32 @@ class FootLock:
                 a = 1.0 - math.exp(-dt[i] / opt.velocity_s)
                 s.velocity = s.velocity + a * (v - s.velocity)
             s.last_root = world[i, 0].copy()
+        return world
+
+    def _ground(
+        self, states: list[_Feet], world: np.ndarray, size: np.ndarray, dt: np.ndarray
+    ) -> np.ndarray:
+        """Bodies placed into the floor, or floating over it for longer than a jump, moved
+        onto it (module doc): each track's vertical correction follows −(lowest sole's
+        height) through a low-pass (``sink_s`` below the floor, ``float_s`` above
+        ``float_height``; 0 in between). Returns the world joints (P, J, 3) moved."""
+        opt = self.options
+        if opt.mode == "off":
+            return world
+        soles = np.minimum(world[:, ANKLE, 1] - ANKLE_HEIGHT * size[:, None],
+                           world[:, TOE, 1] - TOE_HEIGHT * size[:, None]).min(axis=1)  # fmt: skip
+        world = world.copy()
+        for i, s in enumerate(states):
+            low = soles[i] + s.lift
+            if low < 0.0:
+                target, tau = s.lift - low, opt.sink_s
+            elif low > opt.float_height * size[i]:
+                target, tau = s.lift - low, opt.float_s
+            else:
+                target, tau = s.lift, opt.float_s
+            a = 1.0 - math.exp(-dt[i] / tau) if dt[i] > 0 else 1.0
+            s.lift = float(s.lift + a * (target - s.lift))
+            world[i, :, 1] += s.lift
         return world
 
     def _step_states(
@@ -429,8 +482,8 @@ class FootLock:
         for the stance."""
         s.state[f] = PLANTED
         s.anchor[f] = [ankle[0], ANKLE_HEIGHT * size, ankle[2]]
-        s.hinge[f] = _level(hinge)
-        s.anchor_toe[f] = s.anchor[f] + _flat_foot(hinge, size)
+        s.hinge[f] = level(hinge)
+        s.anchor_toe[f] = s.anchor[f] + flat_foot(hinge, s.toe_length)
 
     def _lock(
         self, people: list[TrackedPerson], states: list[_Feet], world: np.ndarray,
@@ -463,10 +516,10 @@ class FootLock:
                     )
                     fit_toe = world[i, TOE[f]] - world[i, ANKLE[f]]
                     # On the floor where the fitted foot is down, as fitted where it is up.
-                    down = float(np.clip((opt.support_height * k - heights[i, f])
-                                         / ((opt.support_height - opt.plant_height) * k), 0, 1))  # fmt: skip
+                    band = (opt.support_height - opt.plant_height) * k
+                    down = float(np.clip((opt.support_height * k - heights[i, f]) / band, 0, 1))
                     land[1] += down * (ANKLE_HEIGHT * k - land[1])
-                    land_toe = fit_toe + down * (_flat_foot(hinges[i, f], k) - fit_toe)
+                    land_toe = fit_toe + down * (flat_foot(hinges[i, f], s.toe_length) - fit_toe)
                     target[i, f] = swing_point(s.start[f][None], land[None], prog, lift)[0]
                     start_toe = s.start_toe[f] - s.start[f]  # the foot turns on the way
                     ease = float(smoothstep(prog)[0])
@@ -506,71 +559,75 @@ class FootLock:
         hinge = np.stack([s.hinge for s in states])[rows, feet]
         held = planted[rows, feet] & ~far[rows, feet]
         hinge = np.where(held[:, None], hinge, np.nan)  # swinging: the fitted knee's
-        return self._solve_legs(people, world, theta, offsets, rows, feet, target[rows, feet],
+        return solve_legs(people, world, theta, offsets, rows, feet, target[rows, feet],
                                 target_toe[rows, feet], thigh[rows, feet], shin[rows, feet],
                                 hinge)  # fmt: skip
 
-    @staticmethod
-    def _solve_legs(
-        people: list[TrackedPerson], world: np.ndarray, theta: np.ndarray, offsets: np.ndarray,
-        rows: np.ndarray, feet: np.ndarray, target: np.ndarray, target_toe: np.ndarray,
-        thigh: np.ndarray, shin: np.ndarray, hinge: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """IK of the legs (rows, feet) onto their ankle and toe targets (F, 3) world, each
-        knee's hinge near ``hinge`` (F, 3) world (NaN: the fitted knee's): θ's hip, knee and
-        ankle angles, then forward kinematics of everyone, each posed about its root in
-        ``world`` (P, J, 3). Returns world joints (P, J, 3) and θ (P, D)."""
-        # Work in each person's root frame: world = R_root_world · (camera pose − root) + root.
-        # The fitted camera-frame pose gives the pelvis's rotation G_p (camera frame) and the
-        # person's world ← camera rotation M (from the world joints of two frames' worth of
-        # the same skeleton: M = W · C⁻¹ with the root's world and camera rotations).
-        pose = forward_kinematics(theta, offsets)
-        m = np.stack([_world_from_camera(q) for q in people])  # (P, 3, 3)
-        mr = m[rows]
-        hip = world[rows, HIP[feet]]
-        fitted = np.einsum("fab,fb->fa", mr, pose.world[rows, HIP[feet]][..., 0])  # world
-        own = np.isfinite(hinge[:, 0])
-        hinge = np.where(own[:, None], hinge, fitted)
-        hinge[own] *= np.sign(np.sum(hinge[own] * fitted[own], -1, keepdims=True) + 1e-12)
-        frame_w, bend, reached = two_bone_ik(hip, hinge, target, thigh, shin)
-        # The thigh's frame in the camera frame, then relative to the pelvis: the hip's local
-        # rotation (its Euler angles: θ's hip DOFs).
-        frame_c = np.einsum("fba,fbc->fac", mr, frame_w)  # Mᵀ · frame
-        g_pelvis = pose.world[rows, 0]
-        local_hip = np.einsum("fba,fbc->fac", g_pelvis, frame_c)
-        theta[rows[:, None], _DOF["hip"][feet]] = matrix_to_euler(local_hip)
-        theta[rows, _DOF["knee"][feet]] = bend
-        # The ankle aims the foot at the toe target, in the shin's frame.
-        g_hip = np.einsum("fab,fbc->fac", g_pelvis, euler_to_matrix(matrix_to_euler(local_hip)))
-        knee_angles = np.zeros((len(rows), 3))
-        knee_angles[:, 0] = theta[rows, _DOF["knee"][feet]]
-        g_shin = g_hip @ euler_to_matrix(knee_angles)
-        toe_dir_c = np.einsum("fba,fb->fa", mr, target_toe - reached)
-        shin_local = np.einsum("fba,fb->fa", g_shin, toe_dir_c)
-        theta[rows[:, None], _DOF["ankle"][feet]] = aim_ankle(shin_local)
-        theta = clip_to_limits(theta)
-        posed = forward_kinematics(theta, offsets).positions  # camera frame, root as before
-        out = world.copy()
-        touched = np.unique(rows)
-        rel = posed[touched] - posed[touched, :1]
-        out[touched] = world[touched, :1] + np.einsum("pab,pjb->pja", m[touched], rel)
-        return out, theta
+
+def solve_legs(
+    people: list[TrackedPerson], world: np.ndarray, theta: np.ndarray, offsets: np.ndarray,
+    rows: np.ndarray, feet: np.ndarray, target: np.ndarray, target_toe: np.ndarray,
+    thigh: np.ndarray, shin: np.ndarray, hinge: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """IK of the legs (rows, feet) onto their ankle and toe targets (F, 3) world, each
+    knee's hinge near ``hinge`` (F, 3) world (NaN: the fitted knee's): θ's hip, knee and
+    ankle angles, then forward kinematics of everyone, each posed about its root in
+    ``world`` (P, J, 3). Returns world joints (P, J, 3) and θ (P, D)."""
+    # Work in each person's root frame: world = R_root_world · (camera pose − root) + root.
+    # The fitted camera-frame pose gives the pelvis's rotation G_p (camera frame) and the
+    # person's world ← camera rotation M (from the world joints of two frames' worth of
+    # the same skeleton: M = W · C⁻¹ with the root's world and camera rotations).
+    pose = forward_kinematics(theta, offsets)
+    m = np.stack([world_from_camera(q) for q in people])  # (P, 3, 3)
+    mr = m[rows]
+    hip = world[rows, HIP[feet]]
+    fitted = np.einsum("fab,fb->fa", mr, pose.world[rows, HIP[feet]][..., 0])  # world
+    own = np.isfinite(hinge[:, 0])
+    hinge = np.where(own[:, None], hinge, fitted)
+    hinge[own] *= np.sign(np.sum(hinge[own] * fitted[own], -1, keepdims=True) + 1e-12)
+    # A kept hinge holds a planted foot's heading (hinge × up): the leg's plane holds it.
+    heading = np.where(own[:, None], np.cross(hinge, np.array([0.0, 1.0, 0.0])), np.nan)
+    frame_w, bend, reached = two_bone_ik(hip, hinge, target, thigh, shin, heading)
+    # The thigh's frame in the camera frame, then relative to the pelvis: the hip's local
+    # rotation (its Euler angles: θ's hip DOFs).
+    frame_c = np.einsum("fba,fbc->fac", mr, frame_w)  # Mᵀ · frame
+    g_pelvis = pose.world[rows, 0]
+    local_hip = np.einsum("fba,fbc->fac", g_pelvis, frame_c)
+    theta[rows[:, None], _DOF["hip"][feet]] = matrix_to_euler(local_hip)
+    theta[rows, _DOF["knee"][feet]] = bend
+    # The ankle aims the foot at the toe target, in the shin's frame.
+    g_hip = np.einsum("fab,fbc->fac", g_pelvis, euler_to_matrix(matrix_to_euler(local_hip)))
+    knee_angles = np.zeros((len(rows), 3))
+    knee_angles[:, 0] = theta[rows, _DOF["knee"][feet]]
+    g_shin = g_hip @ euler_to_matrix(knee_angles)
+    # The foot can only turn in the leg's plane (the ankle's angles): the toe's direction in it.
+    toe_dir = target_toe - reached
+    toe_dir -= np.sum(toe_dir * frame_w[..., 0], -1, keepdims=True) * frame_w[..., 0]
+    toe_dir_c = np.einsum("fba,fb->fa", mr, toe_dir)
+    shin_local = np.einsum("fba,fb->fa", g_shin, toe_dir_c)
+    theta[rows[:, None], _DOF["ankle"][feet]] = aim_ankle(shin_local)
+    theta = clip_to_limits(theta)
+    posed = forward_kinematics(theta, offsets).positions  # camera frame, root as before
+    out = world.copy()
+    touched = np.unique(rows)
+    rel = posed[touched] - posed[touched, :1]
+    out[touched] = world[touched, :1] + np.einsum("pab,pjb->pja", m[touched], rel)
+    return out, theta
 
 
-def _level(hinge: np.ndarray) -> np.ndarray:
+def level(hinge: np.ndarray) -> np.ndarray:
     """A knee's hinge axis (3,) made level (y = 0) and unit; the x axis if it is vertical."""
     level = np.array([hinge[0], 0.0, hinge[2]])
     n = np.linalg.norm(level)
     return level / n if n > 1e-6 else np.array([1.0, 0.0, 0.0])
 
 
-def _flat_foot(hinge: np.ndarray, size: float) -> np.ndarray:
-    """(3,) ankle → toe of a flat foot pointing where a knee with this hinge (3,) points
-    (hinge × up), at a person's size."""
-    ahead = np.cross(_level(hinge), np.array([0.0, 1.0, 0.0]))
-    return np.asarray(
-        ahead * TOE_REACH * size + np.array([0.0, (TOE_HEIGHT - ANKLE_HEIGHT) * size, 0.0])
-    )
+def flat_foot(hinge: np.ndarray, toe_length: float) -> np.ndarray:
+    """(3,) ankle → toe of a flat foot (the rest foot's pitch: the toe below the ankle by 0.06
+    of 0.15) of that length (metres), pointing where a knee with this hinge (3,) points
+    (hinge × up)."""
+    ahead = np.cross(level(hinge), np.array([0.0, 1.0, 0.0]))
+    return np.asarray(toe_length * (ahead * -_TOE_REST[2] - np.array([0.0, _TOE_REST[1], 0.0])))
 
 
 def _fitted_hinges(people: list[TrackedPerson]) -> np.ndarray:
@@ -578,11 +635,16 @@ def _fitted_hinges(people: list[TrackedPerson]) -> np.ndarray:
     theta = np.stack([p.dofs for p in people]).astype(np.float64)
     offsets = np.stack([p.bone_offsets for p in people]).astype(np.float64)
     g = forward_kinematics(theta, offsets).world[:, HIP][..., 0]  # (P, 2, 3) camera frame
-    m = np.stack([_world_from_camera(p) for p in people])
+    m = np.stack([world_from_camera(p) for p in people])
     return np.asarray(np.einsum("pab,pfb->pfa", m, g))
 
 
-def _size(person: TrackedPerson) -> float:
+def toe_length(person: TrackedPerson) -> float:
+    """The person's foot, ankle to toe (metres; left and right averaged)."""
+    return float(np.mean(np.linalg.norm(person.bone_offsets[TOE], axis=-1)))
+
+
+def size_of(person: TrackedPerson) -> float:
     """A person's size against the rest skeleton (their leg length / the rest leg's)."""
     legs = np.linalg.norm(person.bone_offsets[KNEE], axis=-1) + np.linalg.norm(
         person.bone_offsets[ANKLE], axis=-1
@@ -590,7 +652,7 @@ def _size(person: TrackedPerson) -> float:
     return float(np.mean(legs) / _REST_LEG) if np.all(legs > 0) else 1.0
 
 
-def _world_from_camera(person: TrackedPerson) -> np.ndarray:
+def world_from_camera(person: TrackedPerson) -> np.ndarray:
     """(3, 3) the rotation taking this person's camera-frame vectors to the world frame: its
     root's world rotation times the inverse of its camera-frame one."""
     from scipy.spatial.transform import Rotation
@@ -600,7 +662,7 @@ def _world_from_camera(person: TrackedPerson) -> np.ndarray:
     return np.asarray(w @ c.T)
 
 
-def _with_pose(
+def with_pose(
     person: TrackedPerson, world: np.ndarray, theta: np.ndarray | None, plane: GroundPlane,
     probability: np.ndarray, state: np.ndarray,
 ) -> TrackedPerson:  # fmt: skip
@@ -608,19 +670,22 @@ def _with_pose(
     the camera-frame joints, root and rotations made to agree."""
     if theta is None and np.array_equal(world, person.world_joints):
         return replace(person, contacts=probability, contact_state=state)
-    m = _world_from_camera(person)
+    m = world_from_camera(person)
     camera = (world - world[:1]) @ m + _camera_root(world[0], plane)
-    rotations = person.rotations
+    rotations, world_q = person.rotations, person.world_root_rotation
     dofs = person.dofs.copy()
     if theta is not None:
+        from scipy.spatial.transform import Rotation
+
         pose = forward_kinematics(theta[None], person.bone_offsets[None])
         rotations = pose.quaternions()[0]
+        world_q = Rotation.from_matrix(m @ pose.local[0, 0]).as_quat(canonical=True)
         dofs = theta.copy()
     dofs[0:3] = camera[0]
     return replace(
         person, joints_3d=camera, rotations=rotations, root_position=camera[0].copy(),
         dofs=dofs, world_joints=world, world_root_position=world[0].copy(),
-        contacts=probability, contact_state=state,
+        world_root_rotation=world_q, contacts=probability, contact_state=state,
     )  # fmt: skip
 
 

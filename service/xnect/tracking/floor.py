@@ -194,11 +194,19 @@ def fit_floor(
 
 class FloorEstimator:
     """Collects feet frame by frame and refits the floor when due (module doc). With a given
-    plane it only reports that plane."""
+    plane it only reports that plane; with a known floor (``known``: one estimated before, as
+    a clip's first pass finds it over the whole clip) it reports that floor from the first
+    frame, as it is."""
 
-    def __init__(self, options: FloorOptions = FloorOptions(), given: GroundPlane | None = None):
+    def __init__(
+        self,
+        options: FloorOptions = FloorOptions(),
+        given: GroundPlane | None = None,
+        known: Floor | None = None,
+    ):
         self.options = options
         self.given = given
+        self.known = known
         self.reset()
 
     def reset(self) -> None:
@@ -212,7 +220,10 @@ class FloorEstimator:
         self._outer = np.zeros((3, 3))
         self._since_fit = 0
         self._new = 0  # feet added since the last fit
-        self.floor = Floor.given(self.given) if self.given else default_floor(self.options)
+        if self.known is not None:
+            self.floor = self.known
+        else:
+            self.floor = Floor.given(self.given) if self.given else default_floor(self.options)
         self.found_at: int | None = None  # frame index at which the floor was first found
         self._frames = 0
 
@@ -225,7 +236,7 @@ class FloorEstimator:
         """This frame's planted feet (K, 3) camera frame, their heights (K,) and person ids
         (K,); then refit if due."""
         self._frames += 1
-        if self.given is not None:
+        if self.given is not None or self.known is not None:
             return
         m = self.options.max_points
         feet, heights, people = feet[-m:], heights[-m:], people[-m:]
@@ -243,7 +254,7 @@ class FloorEstimator:
         foot over the floor as it was before this frame (P,) (an index into FOOT_JOINTS)."""
         self._frames += 1
         plane = self.floor.plane
-        if self.given is not None:
+        if self.given is not None or self.known is not None:
             return planted_feet(positions, plane)[0]
         feet, n = kernels.floor_evidence(
             positions, seen, _ANKLES, tracked, FOOT_JOINTS, FOOT_HEIGHTS, plane.up,

@@ -404,9 +404,15 @@ class _Tracks:
 class Tracker:
     """Stage III for one stream. Not thread-safe; one instance per session/video."""
 
-    def __init__(self, camera: Camera, options: TrackerOptions = TrackerOptions()) -> None:
+    def __init__(
+        self, camera: Camera, options: TrackerOptions = TrackerOptions(), floor: Floor | None = None
+    ) -> None:
+        """floor: a floor known before the first frame (a clip's first pass found it over the
+        whole clip): used from the first frame as it is, not refitted (``camera.ground``, a
+        given plane, takes precedence)."""
         self.camera = camera
         self.options = options
+        self.known_floor = None if camera.ground is not None else floor
         self.reset()
 
     timings: StageTimings | None = None
@@ -415,7 +421,7 @@ class Tracker:
 
     def reset(self) -> None:
         """Forget every track and the floor evidence; ids start again from 1."""
-        self._floor = FloorEstimator(self.options.floor, self.camera.ground)
+        self._floor = FloorEstimator(self.options.floor, self.camera.ground, self.known_floor)
         self._place_settings = _place_settings(self.options)
         self._tracks = _Tracks(self.options)
         self._next_id = 1

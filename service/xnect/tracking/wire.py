@@ -8,9 +8,10 @@ from typing import Any
 
 import numpy as np
 
+from xnect.tracking.contacts import STATE_NAMES
 from xnect.tracking.floor import Floor
 from xnect.tracking.tracker import TrackedPerson
-from xnect.wire import FloorResult, PersonResult, rounded
+from xnect.wire import FloorResult, FootContact, PersonResult, rounded
 
 
 def tracked_to_wire(person: TrackedPerson) -> PersonResult:
@@ -22,7 +23,8 @@ def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
     """All fields filled: id, score, joints_2d (px, 2 decimals), confidence, joints_3d (metres,
     camera frame, absolute: root_relative False, 5 decimals = 0.01 mm), rotations (unit
     quaternions x, y, z, w), root_position, dofs (θ, see /v1/skeleton), tracking_state, and
-    the world frame's joints, root position and rotation, root state and spread.
+    the world frame's joints, root position and rotation, root state and spread, and the
+    feet's contacts.
 
     Each field of every person is stacked and rounded in one call (a frame's people cost
     little more than one), and the models are built without validation: every value is a
@@ -42,6 +44,8 @@ def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
     root, w_root = field("root_position", 5), field("world_root_position", 5)
     w_rot = field("world_root_rotation", 6)
     state = np.stack([p.tracking_state for p in people]).astype(int).tolist()
+    prob = field("contacts", 3)
+    feet = np.stack([p.contact_state for p in people]).astype(int).tolist()
     return [
         PersonResult.model_construct(
             id=int(p.id),
@@ -59,6 +63,12 @@ def people_to_wire(people: Sequence[TrackedPerson]) -> list[PersonResult]:
             world_root_rotation=w_rot[i],
             root_state=int(p.root_state),
             root_sd_m=round(float(p.root_sd), 4),
+            contacts=[
+                FootContact.model_construct(
+                    foot=side, state=STATE_NAMES[feet[i][f]], probability=prob[i][f]
+                )
+                for f, side in enumerate(("left", "right"))
+            ],
         )
         for i, p in enumerate(people)
     ]

@@ -118,9 +118,20 @@ class Stage3Tracker:
 
     kind = "stage3"
 
-    def __init__(self, camera: CameraSpec, ground: GroundPlane | None, options: SessionOptions):
+    def __init__(
+        self,
+        camera: CameraSpec,
+        ground: GroundPlane | None,
+        options: SessionOptions,
+        known_floor: Any = None,
+        foot_lock: str = "auto",
+    ):
+        """known_floor: a ``tracking.floor.Floor`` known before the first frame (a clip's
+        first pass); foot_lock: the mode when the session's options leave it
+        (``contacts.py``)."""
         from xnect.tracking.camera import Camera
         from xnect.tracking.camera import GroundPlane as Ground
+        from xnect.tracking.contacts import FootLock, FootLockOptions
         from xnect.tracking.tracker import Tracker, TrackerOptions
         from xnect.tracking.wire import floor_to_wire, people_to_wire
 
@@ -133,13 +144,17 @@ class Stage3Tracker:
                         math.radians(ground.roll_deg))
         )  # fmt: skip
         cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, floor)
-        self._tracker = Tracker(cam, tracker_options(TrackerOptions(), options))
+        self._tracker = Tracker(cam, tracker_options(TrackerOptions(), options), known_floor)
+        mode = options.foot_lock or foot_lock
+        self._feet = FootLock(FootLockOptions(mode=mode))  # type: ignore[arg-type]
         self.max_people = options.max_people
 
     def update(
         self, frame_bgr: np.ndarray, poses: FramePoses, timestamp_us: int
     ) -> tuple[list[PersonResult], list[Any]]:
         tracked = list(self._tracker.update(frame_bgr, poses, timestamp_us))
+        floor = self._tracker.floor
+        tracked = self._feet.apply(tracked, timestamp_us, floor.plane, floor.source != "default")
         people = self._to_wire(tracked)
         if self.max_people is not None and len(people) > self.max_people:
             keep = sorted(range(len(people)), key=lambda i: -people[i].score)[: self.max_people]
@@ -153,6 +168,12 @@ class Stage3Tracker:
 
     def reset(self) -> None:
         self._tracker.reset()
+        self._feet.reset()
+
+    @property
+    def floor_state(self) -> Any:
+        """The tracker's ``tracking.floor.Floor`` (the plane, its confidence and source)."""
+        return self._tracker.floor
 
 
 def tracker_options(base: Any, options: SessionOptions) -> Any:
@@ -184,9 +205,14 @@ def person_stream(defaults: ScheduleOptions, options: SessionOptions) -> PersonS
 
 
 def make_tracker(
-    camera: CameraSpec, ground: GroundPlane | None, options: SessionOptions
+    camera: CameraSpec,
+    ground: GroundPlane | None,
+    options: SessionOptions,
+    floor: Any = None,
+    foot_lock: str = "auto",
 ) -> SessionTracker:
-    """One new tracker for one session or clip."""
+    """One new tracker for one session or clip (floor: a floor known beforehand, a clip's
+    first pass; foot_lock: the worker's default mode)."""
     if options.tracking:
-        return Stage3Tracker(camera, ground, options)
+        return Stage3Tracker(camera, ground, options, floor, foot_lock)
     return PerFrameTracker(options.max_people)
