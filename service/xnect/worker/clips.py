@@ -9,6 +9,12 @@ per person id) instead; it is still served as their BVH. Results are written to 
 and renamed into place before the job is marked done (exports: built in a ``*.partial``
 folder and renamed), so a result file is never half-written. On start, jobs left ``running``
 by a killed worker go back to ``queued`` and run again from the first frame.
+
+A tracked clip without a given floor is read twice: the first pass (Stage I–III, nothing
+written) finds the floor over the whole clip and keeps each frame's Stage I/II poses; the
+second runs Stage III afresh on those poses, on that floor from the first frame (the foot lock
+on), and writes the results. The second pass takes ``SECOND_PASS_BATCH`` times as many frames
+a step (no models run), and the progress counts both passes.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import numpy as np
 from xnect.export.rigs import Rig
 from xnect.files import PARTIAL, durable_replace
 from xnect.pipeline.schedule import PersonStream
-from xnect.pipeline.types import PoseEstimator, StageTimings
+from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.security import new_token
 from xnect.wire import CameraIn, ClipState, FrameResult, GroundPlane, SessionOptions
 from xnect.worker.metrics import Metrics
@@ -45,6 +51,7 @@ log = logging.getLogger("xnect.clips")
 
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
+SECOND_PASS_BATCH = 4  # the second pass runs Stage III alone: this many times clip_batch a step
 MOTION_NAME = "result_motion.npz"
 BVH_ZIP_NAME = "result_bvh.zip"  # what clips finished before MOTION_NAME kept
 EXTENSIONS = {"bvh": "bvh", "glb": "glb", "vrma": "vrma", "fbx": "fbx"}
@@ -383,6 +390,13 @@ class _Run:
     last_report: float = 0.0
     last_ts: int = -1
     stream: PersonStream = field(default_factory=PersonStream)  # its people, the schedule
+    # The first pass (finding the floor over the whole clip): each frame's Stage I/II poses,
+    # kept for the second pass, which writes the results (Stage III alone, on that floor).
+    finding_floor: bool = False
+    poses: list[FramePoses] = field(default_factory=list)
+    first_pass_frames: int = 0
+    camera: CameraSpec | None = None
+    options: SessionOptions | None = None
 
 
 class ClipRunner:
@@ -391,7 +405,7 @@ class ClipRunner:
     def __init__(
         self,
         store: ClipStore,
-        make_tracker: Callable[[CameraSpec, GroundPlane | None, SessionOptions], SessionTracker],
+        make_tracker: Callable[..., SessionTracker],
         metrics: Metrics | None,
         batch: int,
         default_fov_deg: float,
@@ -462,16 +476,21 @@ class ClipRunner:
         self.store.start(row.id)
         out = (folder / (JSONL_NAME + PARTIAL)).open("w", encoding="utf-8")
         log.info("clip started", extra={"clip": row.id, "attempt": row.attempts + 1})
+        # Without a given floor, a tracked clip is read twice: the first pass finds the floor
+        # over the whole clip, so that the results stand on it from the first frame.
+        finding = options.tracking and ground is None
+        first = options.model_copy(update={"foot_lock": "off"}) if finding else options
         return _Run(
-            row=row, cap=cap, tracker=self.make_tracker(camera, ground, options), out=out,
+            row=row, cap=cap, tracker=self.make_tracker(camera, ground, first), out=out,
             stream=self.make_stream(options),
             width=row.width or 0, height=row.height or 0, fps=row.video_fps or 30.0,
-            started=time.monotonic(), history=[], ids=set(),
+            started=time.monotonic(), history=[], ids=set(), finding_floor=finding,
+            camera=camera, options=options,
         )  # fmt: skip
 
-    def _read(self, run: _Run) -> list[tuple[int, np.ndarray]]:
+    def _read(self, run: _Run, count: int) -> list[tuple[int, np.ndarray]]:
         frames: list[tuple[int, np.ndarray]] = []
-        while len(frames) < self.batch:
+        while len(frames) < count:
             ok, image = run.cap.read()
             if not ok or image is None:
                 break
@@ -484,17 +503,34 @@ class ClipRunner:
         return frames
 
     def _advance(self, run: _Run, estimator: PoseEstimator) -> None:
-        frames = self._read(run)
+        second = not run.finding_floor and run.first_pass_frames > 0
+        frames = self._read(run, self.batch * (SECOND_PASS_BATCH if second else 1))
         if not frames:
-            self._finish(run)
+            if run.finding_floor:
+                self._second_pass(run)
+            else:
+                self._finish(run)
             return
-        timings = StageTimings()
-        # consecutive frames of one clip: each frame looks first where the previous frame's
-        # people were (so they are run one after another, not as one batch)
-        poses = [run.stream.estimate(estimator, image, timings) for _, image in frames]
-        if self.metrics is not None:
-            self.metrics.batch_frames.labels("clip").observe(len(frames))
-            self.metrics.clip_frames.inc(len(frames))
+        if second:  # Stage III alone, on the first pass's poses
+            start = run.index
+            poses = run.poses[start : start + len(frames)]
+            if len(poses) != len(frames):
+                raise ClipError("the video gave more frames the second time it was read")
+        else:
+            timings = StageTimings()
+            # consecutive frames of one clip: each frame looks first where the previous
+            # frame's people were (so they are run one after another, not as one batch)
+            poses = [run.stream.estimate(estimator, image, timings) for _, image in frames]
+            if self.metrics is not None:
+                self.metrics.batch_frames.labels("clip").observe(len(frames))
+                self.metrics.clip_frames.inc(len(frames))
+        if run.finding_floor:
+            for (ts, image), p in zip(frames, poses, strict=True):
+                run.tracker.update(image, p, ts)
+                run.poses.append(p)
+                run.index += 1
+            self._report(run, run.index // 2)
+            return
         for (ts, image), p in zip(frames, poses, strict=True):
             people, tracked = run.tracker.update(image, p, ts)
             h, w = image.shape[:2]
@@ -506,14 +542,35 @@ class ClipRunner:
             run.history.append(tracked)
             run.ids.update(int(pp.id) for pp in people if pp.id is not None)
             run.index += 1
+        done = (run.first_pass_frames + run.index) // 2 if second else run.index
+        self._report(run, done)
+
+    def _report(self, run: _Run, frames_done: int) -> None:
         now = time.monotonic()
         if now - run.last_report > 0.5:
             run.last_report = now
-            self.store.progress(run.row.id, run.index, self._fps(run))
+            self.store.progress(run.row.id, frames_done, self._fps(run))
+
+    def _second_pass(self, run: _Run) -> None:
+        """The first pass is over: the video again from its start, Stage III afresh on the
+        floor it found (the default where it found none, as a live session starts)."""
+        floor = getattr(run.tracker, "floor_state", None)
+        known = floor if floor is not None and floor.source == "estimated" else None
+        if known is not None and known.confidence < 0.5:  # FloorOptions.found_confidence
+            known = None
+        run.cap.release()
+        cap = cv2.VideoCapture(str(self.store.folder(run.row.id) / INPUT_NAME))
+        if not cap.isOpened():
+            raise ClipError("video can no longer be opened")
+        assert run.camera is not None and run.options is not None
+        run.cap, run.finding_floor = cap, False
+        run.first_pass_frames, run.index, run.last_ts = run.index, 0, -1
+        run.tracker = self.make_tracker(run.camera, None, run.options, known)
 
     def _fps(self, run: _Run) -> float | None:
         elapsed = time.monotonic() - run.started
-        return round(run.index / elapsed, 3) if elapsed > 0 and run.index else None
+        done = run.first_pass_frames + run.index  # frames read, both passes
+        return round(done / 2 / elapsed, 3) if elapsed > 0 and done else None
 
     def _finish(self, run: _Run) -> None:
         folder = self.store.folder(run.row.id)
