@@ -606,7 +606,10 @@ def solve_legs(
     toe_dir_c = np.einsum("fba,fb->fa", mr, toe_dir)
     shin_local = np.einsum("fba,fb->fa", g_shin, toe_dir_c)
     theta[rows[:, None], _DOF["ankle"][feet]] = aim_ankle(shin_local)
-    theta = clip_to_limits(theta)
+    # The knee within its hinge's range; the hip's and ankle's angles as solved (their limits
+    # are the fit's prior: the solution bends the knee the right way and keeps the hinge).
+    knee = _DOF["knee"]
+    theta[:, knee] = clip_to_limits(theta)[:, knee]
     posed = forward_kinematics(theta, offsets).positions  # camera frame, root as before
     out = world.copy()
     touched = np.unique(rows)

@@ -1,0 +1,313 @@
+"""A clip's motion refined with the whole clip in view (``xnect process``, clip jobs): what a
+live stream cannot do, since it may only look back.
+
+After Stage III and the foot lock (``contacts.FootLock``) have run over the clip, per track
+and per run of consecutive frames:
+
+1. **Zero-phase smoothing** of the fitted pose: θ's angles (unwrapped) and the world root
+   (as the foot lock placed it: on the floor, re-placements spread) through a Gaussian of
+   ``smooth_s`` seconds, forward and backward alike (no lag).
+2. **Feet between their plants**: each stance the foot lock found (a run of ``PLANTED``
+   frames) stands at one place, the median of where the lock held it; between two stances
+   whose frames all swing, the foot moves on one minimum-jerk path from the first place to the
+   next, raised by ``contacts.swing_point``'s lift (``swing_lift``, at most half the step's
+   length), and turns from the first foot's heading to the next's. (Live, the foot lock
+   steers a swing toward where the fitted foot is now: the target moves as the fit does.)
+3. **Reach**: the pelvis lowered where a planted foot is beyond the leg's reach (the need per
+   frame, spread by a sliding maximum of ``drop_spread_s`` and smoothed the same way), then the
+   legs solved onto the feet (``contacts.solve_legs``: two-bone IK and the ankle's aim, written
+   back into θ), the skeleton posed again.
+
+Frames before a track's first stance and after its last, and gaps in which a foot is free
+(raised off the floor), keep the smoothed pose's own feet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+
+from xnect.tracking.camera import GroundPlane
+from xnect.tracking.contacts import (
+    ANKLE,
+    ANKLE_HEIGHT,
+    FREE,
+    HIP,
+    KNEE,
+    PLANTED,
+    SWING,
+    TOE,
+    TOE_HEIGHT,
+    FootLockOptions,
+    flat_foot,
+    level,
+    size_of,
+    smoothstep,
+    solve_legs,
+    swing_point,
+    toe_length,
+    with_pose,
+    world_from_camera,
+)
+from xnect.tracking.kinematics import NUM_DOFS, forward_kinematics
+from xnect.tracking.tracker import TrackedPerson
+
+_ANGLES = slice(3, NUM_DOFS)  # θ's rotations (the root's translation comes from the world)
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """smooth_s: σ of the zero-phase Gaussian on the pose and the root (seconds; 0: none).
+    swing_lift: the highest a foot is raised between two stances (metres at size 1; at most
+    half the step). drop_spread_s: the pelvis's lowering holds for this long around a frame
+    that needs it (seconds). duty: the share of its stride a walker's foot stands.
+    stand_speed: m/s under which a walker stands on both feet. feet: the foot lock's settings
+    (reach, heights)."""
+
+    smooth_s: float = 0.05
+    swing_lift: float = 0.1
+    drop_spread_s: float = 0.15
+    duty: float = 0.6
+    stand_speed: float = 0.15
+    feet: FootLockOptions = field(default_factory=FootLockOptions)
+
+
+def _runs(frames: np.ndarray) -> list[np.ndarray]:
+    """Sorted frame indices (N,) → runs of consecutive ones (each an array of positions)."""
+    cut = np.flatnonzero(np.diff(frames) != 1) + 1
+    return np.split(np.arange(len(frames)), cut)
+
+
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """x (N, ...) smoothed along axis 0 by a zero-phase Gaussian of sigma frames."""
+    if sigma <= 0 or len(x) < 2:
+        return x.copy()
+    return np.asarray(gaussian_filter1d(x, sigma, axis=0, mode="nearest"))
+
+
+def _stances(state: np.ndarray) -> list[tuple[int, int]]:
+    """(N,) foot states → [(first, last)] of each run of PLANTED frames."""
+    planted = np.concatenate([[False], state == PLANTED, [False]])
+    edges = np.flatnonzero(np.diff(planted.astype(np.int8)))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def stride_length(speed: np.ndarray, size: float) -> np.ndarray:
+    """A walker's stride (two steps), metres, at each speed (m/s) and size: 0.55 + 0.7 v
+    (about 1.4 m at 1.2 m/s, 0.95 m at 0.6 m/s), within 0.5–1.6, × size."""
+    return np.asarray(np.clip(0.55 + 0.7 * speed, 0.5, 1.6) * size)
+
+
+def gait_template(phase: np.ndarray, duty: float) -> np.ndarray:
+    """How far ahead of its hip a walker's foot is (−1 … 1) at each point of its stride
+    (phase in [0, 1): the foot lands at 0, ahead, the hip passes over it, it lifts at
+    ``duty``, behind, and swings forward again)."""
+    p = np.mod(phase, 1.0)
+    stance = 1.0 - 2.0 * p / duty
+    swing = -1.0 + 2.0 * (p - duty) / (1.0 - duty)
+    return np.asarray(np.where(p < duty, stance, swing))
+
+
+def gait_states(
+    root: np.ndarray, hips: np.ndarray, ankles: np.ndarray, soles: np.ndarray, fps: float,
+    size: float, options: RefineOptions,
+) -> np.ndarray:  # fmt: skip
+    """Which foot stands, frame by frame (N, 2) (``PLANTED``, ``SWING``, ``FREE``), of a walker
+    whose root (N, 3), hips and ankles (N, 2, 3) (world, smoothed) and soles' heights (N, 2)
+    are known over the clip.
+
+    The stride advances with the distance walked (``stride_length`` at each speed); each foot
+    stands for ``duty`` of its stride, the right half a stride after the left; the stride's
+    start is the one whose template (``gait_template``) best matches how far ahead of its hip
+    each fitted foot is (a fit whose legs walk sets it; one whose legs do not leaves it
+    free). Frames slower than ``stand_speed`` stand on both feet; a foot whose fitted sole is
+    more than ``feet.support_height`` off the floor is free (as fitted)."""
+    n = len(root)
+    velocity = np.gradient(root[:, [0, 2]], axis=0) * fps if n > 1 else np.zeros((n, 2))
+    speed = np.linalg.norm(velocity, axis=1)
+    moving = speed > options.stand_speed
+    heading = np.where(moving[:, None], velocity / np.maximum(speed, 1e-9)[:, None], np.nan)
+    if moving.any():  # carried over the frames that stand still
+        idx = np.where(moving, np.arange(n), 0)
+        np.maximum.accumulate(idx, out=idx)
+        first = int(np.argmax(moving))
+        idx[:first] = first
+        heading = heading[idx]
+    else:
+        heading = np.tile([0.0, 1.0], (n, 1))
+    phase = np.cumsum(np.where(moving, speed / stride_length(speed, size), 0.0)) / fps
+    ahead = np.einsum("nfa,na->nf", (ankles - hips)[..., [0, 2]], heading)  # (N, 2) metres
+    grid = np.linspace(0.0, 1.0, 48, endpoint=False)
+    w = moving[:, None].astype(float)
+    sides = np.array([0.0, 0.5])  # the right foot half a stride after the left
+    fit = [
+        np.sum(w * ahead * gait_template(phase[:, None] + g + sides, options.duty)) for g in grid
+    ]
+    start = grid[int(np.argmax(fit))]
+    stride = np.mod(phase[:, None] + start + sides, 1.0)
+    state = np.where((stride < options.duty) | ~moving[:, None], PLANTED, SWING)
+    return np.where(np.abs(soles) > options.feet.support_height * size, FREE, state)
+
+
+def reachable(
+    anchor: np.ndarray, hips: np.ndarray, reach: np.ndarray, drop: float, iterations: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
+    """A stance's ankle place (3,) moved over the floor as little as it can so that the hips
+    (N, 3) of its frames, lowered by up to ``drop`` metres, reach it (legs of ``reach`` (N,)
+    metres): alternating projections onto the discs about each hip. Returns the place and
+    which frames (N,) reach it."""
+    a = anchor.copy()
+    vert = np.maximum(hips[:, 1] - a[1] - drop, 0.0)
+    radius = np.sqrt(np.maximum(reach**2 - vert**2, 0.0))  # (N,) over the floor
+    for _ in range(iterations):
+        off = a[[0, 2]] - hips[:, [0, 2]]
+        dist = np.linalg.norm(off, axis=1)
+        over = dist > radius
+        if not over.any():
+            break
+        fix = (off[over] * ((radius[over] / np.maximum(dist[over], 1e-9)) - 1.0)[:, None]).mean(0)
+        a[[0, 2]] += fix
+    ok = np.linalg.norm(a[[0, 2]] - hips[:, [0, 2]], axis=1) <= radius + 0.01
+    return a, ok
+
+
+def foot_targets(
+    state: np.ndarray, ankles: np.ndarray, toes: np.ndarray, hinges: np.ndarray,
+    size: float, lift: float, foot: float, hips: np.ndarray, reach: np.ndarray, drop: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One foot over a run of N frames: its states (N,), where the foot lock held its ankle
+    and toe (N, 3) and its knee's hinge (N, 3), world, the person's size and the foot's length
+    (m), its hip (N, 3) and the leg's reach (N,) (m; the pelvis may drop by ``drop`` m) → ankle
+    and toe targets (N, 3) (NaN: none),
+    the hinge to keep (N, 3) (NaN: the pose's own) and whether it is planted (N,) (module doc,
+    step 2)."""
+    n = len(state)
+    target = np.full((n, 3), np.nan)
+    target_toe = np.full((n, 3), np.nan)
+    hinge = np.full((n, 3), np.nan)
+    state = state.copy()
+    stances = []
+    for a, b in _stances(state):  # each stance's place within reach of all its frames' hips
+        ankle, ok = reachable(np.median(ankles[a : b + 1], axis=0), hips[a : b + 1],
+                              reach[a : b + 1], drop)  # fmt: skip
+        if not ok.all():  # the body walked on beyond the leg's reach: the foot lifts there
+            last = a + int(np.flatnonzero(ok)[-1]) if ok.any() else a - 1
+            state[last + 1 : b + 1] = SWING
+            if last < a:
+                continue
+            b = last
+        stances.append((a, b, ankle))
+    places = []
+    for a, b, ankle in stances:
+        h = level(np.median(hinges[a : b + 1], axis=0))
+        toe = ankle + flat_foot(h, foot)
+        target[a : b + 1], target_toe[a : b + 1], hinge[a : b + 1] = ankle, toe, h
+        places.append((ankle, toe - ankle, h))
+    for (_, b0, _), (a1, _, _), (p0, t0, _), (p1, t1, _) in zip(
+        stances, stances[1:], places, places[1:], strict=False
+    ):
+        gap = np.arange(b0 + 1, a1)
+        if not len(gap) or not np.all(state[gap] == SWING):
+            continue
+        s = (gap - b0) / (a1 - b0)
+        step = float(np.linalg.norm((p1 - p0)[[0, 2]]))
+        height = np.full(len(gap), min(lift * size, 0.5 * step))
+        target[gap] = swing_point(np.tile(p0, (len(gap), 1)), np.tile(p1, (len(gap), 1)), s,
+                                  height)  # fmt: skip
+        turn = smoothstep(s)[:, None]
+        target_toe[gap] = target[gap] + t0 + turn * (t1 - t0)
+    return target, target_toe, hinge, state == PLANTED
+
+
+def refine_clip(
+    fitted: Sequence[Sequence[TrackedPerson]],
+    locked: Sequence[Sequence[TrackedPerson]],
+    fps: float,
+    planes: Sequence[GroundPlane],
+    options: RefineOptions = RefineOptions(),
+) -> list[list[TrackedPerson]]:
+    """A clip's tracked people (``fitted``: Stage III's, ``locked``: after the foot lock, the
+    same people frame by frame) → the people refined (module doc), frame by frame in the same
+    order. planes: each frame's floor."""
+    if len(fitted) != len(locked) or len(planes) != len(fitted):
+        raise ValueError(
+            f"refine_clip: expected as many frames of fitted, locked and planes, got "
+            f"{len(fitted)}, {len(locked)}, {len(planes)}"
+        )
+    out: list[list[TrackedPerson]] = [list(f) for f in locked]
+    where: dict[int, list[tuple[int, int]]] = {}
+    for i, people in enumerate(locked):
+        for k, p in enumerate(people):
+            where.setdefault(p.id, []).append((i, k))
+    for seen in where.values():
+        frames = np.array([i for i, _ in seen])
+        for run in _runs(frames):
+            at = [seen[r] for r in run]
+            refined = _refine_run([fitted[i][k] for i, k in at], [locked[i][k] for i, k in at],
+                                  [planes[i] for i, _ in at], fps, options)  # fmt: skip
+            for (i, k), person in zip(at, refined, strict=True):
+                out[i][k] = person
+    return out
+
+
+def _refine_run(
+    fitted: list[TrackedPerson], locked: list[TrackedPerson], planes: list[GroundPlane],
+    fps: float, options: RefineOptions,
+) -> list[TrackedPerson]:  # fmt: skip
+    """One track's consecutive frames (module doc, steps 1–3)."""
+    sigma = options.smooth_s * fps
+    theta = np.stack([p.dofs for p in fitted]).astype(np.float64)
+    theta[:, _ANGLES] = _smooth(np.unwrap(theta[:, _ANGLES], axis=0), sigma)
+    offsets = np.stack([p.bone_offsets for p in fitted]).astype(np.float64)
+    root = _smooth(np.stack([p.world_joints[0] for p in locked]).astype(np.float64), sigma)
+    m = np.stack([world_from_camera(p) for p in fitted])  # (N, 3, 3)
+    rel = forward_kinematics(theta, offsets).positions
+    world = root[:, None] + np.einsum("nab,njb->nja", m, rel - rel[:, :1])
+    # The feet: which stands when (the gait over the clip), placed where the pose put them.
+    size = float(np.median([size_of(p) for p in fitted]))
+    soles = np.minimum(
+        world[:, ANKLE, 1] - ANKLE_HEIGHT * size, world[:, TOE, 1] - TOE_HEIGHT * size
+    )
+    state = gait_states(root, world[:, HIP], world[:, ANKLE], soles, fps, size, options)
+    pose = forward_kinematics(theta, offsets)
+    hinges = np.einsum("nab,nfb->nfa", m, pose.world[:, HIP][..., 0])  # (N, 2, 3) world
+    foot = float(np.median([toe_length(p) for p in fitted]))
+    thigh = np.linalg.norm(offsets[:, KNEE], axis=-1)
+    shin = np.linalg.norm(offsets[:, ANKLE], axis=-1)
+    reach = (thigh + shin) * options.feet.reach
+    hips = world[:, HIP]
+    targets = [foot_targets(state[:, f], world[:, ANKLE[f]], world[:, TOE[f]], hinges[:, f], size,
+                            options.swing_lift, foot, hips[:, f], reach[:, f],
+                            options.feet.max_drop * size) for f in (0, 1)]  # fmt: skip
+    target = np.stack([t[0] for t in targets], axis=1)  # (N, 2, 3)
+    target_toe = np.stack([t[1] for t in targets], axis=1)
+    hinge = np.stack([t[2] for t in targets], axis=1)
+    planted = np.stack([t[3] for t in targets], axis=1)  # (N, 2)
+    # The pelvis lowered where a planted foot is out of reach (spread and smoothed).
+    horiz = np.linalg.norm((target - hips)[..., [0, 2]], axis=-1)
+    vert = hips[..., 1] - target[..., 1]
+    need = np.where(planted, vert - np.sqrt(np.maximum(reach**2 - horiz**2, 0.0)), 0.0)
+    need = np.clip(np.nan_to_num(need), 0.0, options.feet.max_drop * size).max(axis=1)
+    spread = max(1, round(options.drop_spread_s * fps))
+    drop = _smooth(maximum_filter1d(need, 2 * spread + 1, mode="nearest"), max(sigma, 1.0))
+    world[..., 1] -= drop[:, None]
+    active = np.isfinite(target[..., 0])
+    rows, feet = np.nonzero(active)
+    if len(rows):
+        world, theta = solve_legs(
+            fitted, world, theta, offsets, rows, feet, target[rows, feet],
+            target_toe[rows, feet], thigh[rows, feet], shin[rows, feet], hinge[rows, feet],
+        )  # fmt: skip
+    return [
+        with_pose(p, world[k], theta[k], planes[k], q.contacts, planted_state(state[k], planted[k]))
+        for k, (p, q) in enumerate(zip(fitted, locked, strict=True))
+    ]
+
+
+def planted_state(state: np.ndarray, planted: np.ndarray) -> np.ndarray:
+    """A frame's feet (2,): the gait's states, planted where a stance was kept (one the body
+    walked on beyond reach ends early, ``foot_targets``)."""
+    return np.where(planted, PLANTED, np.where(state == PLANTED, SWING, state))
