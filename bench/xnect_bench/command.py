@@ -23,8 +23,8 @@ def add_command(sub: Any) -> None:
         "what",
         nargs="?",
         default="pipeline",
-        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, schedule, identity, "
-        "all, backbone, native_people",
+        help="pipeline, people, mediapipe, crowd, sessions, stage3, floor, motion, schedule, "
+        "identity, all, backbone, native_people",
     )
     p.add_argument("--cache-dir", default=None)
     p.add_argument(
@@ -49,7 +49,7 @@ def add_command(sub: Any) -> None:
     p.add_argument("--batch-window-ms", type=float, default=None)
     p.add_argument("--no-mediapipe", action="store_true", help="all: leave MediaPipe out")
     p.add_argument(
-        "--video", default=None, help="floor, schedule: the real video (default vtest.avi)"
+        "--video", default=None, help="floor, motion, schedule: the real video (default vtest.avi)"
     )
     p.add_argument("--out", default=None, help="also write the JSON to this file")
     p.add_argument(

@@ -312,8 +312,11 @@ def _errors(frames: Frames, truth: np.ndarray) -> dict[str, float | None]:
 
 
 def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
-    """Stage I–III over the video as ``xnect process`` runs it, then the foot lock off and on
-    on the same tracked people."""
+    """Stage I–III over the video as ``xnect process`` runs it, in three ways on the same
+    Stage I/II poses: ``before`` (one pass, the floor found as the clip goes, no foot lock:
+    the code before the foot lock), ``off`` (two passes: Stage III again on the floor the
+    first found, from the first frame; no foot lock) and ``auto`` (that, with the foot
+    lock: what ``xnect process`` writes)."""
     from xnect.media import iter_frames, probe
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
 
@@ -323,17 +326,29 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     first = next(iter_frames(path))
     height, width = first.image.shape[:2]
     stream = PersonStream(ScheduleOptions.from_settings(runtime_settings()))
-    tracker = Tracker(Camera.from_fov(width, height, fov_deg))
-    tracked, planes, known = [], [], []
+    cam = Camera.from_fov(width, height, fov_deg)
+    tracker = Tracker(cam)
+    before, poses = [], []
     for frame in iter_frames(path):
-        poses = stream.estimate(estimator, frame.image)
-        tracked.append(tracker.update(frame.image, poses, frame.timestamp_us))
-        planes.append(tracker.floor.plane)
-        known.append(tracker.floor.source != "default")
+        poses.append(stream.estimate(estimator, frame.image))
+        before.append(tracker.update(frame.image, poses[-1], frame.timestamp_us))
+    floor = tracker.floor
+    second = Tracker(cam, floor=floor if floor.source == "estimated" else None)
+    tracked = [second.update(frame.image, poses[i], frame.timestamp_us)
+               for i, frame in enumerate(iter_frames(path))]  # fmt: skip
+    plane = second.floor.plane
+    known = second.floor.source != "default"
     fps = info.fps or 25.0
-    out: dict[str, Any] = {"video": path.name, "frames": len(tracked), "fps": fps}
+    out: dict[str, Any] = {
+        "video": path.name, "frames": len(tracked), "fps": fps,
+        "floor": {"source": floor.source, "found_at_frame": tracker.floor_found_at,
+                  "height_m": round(floor.plane.camera_height, 3),
+                  "pitch_deg": round(math.degrees(floor.plane.pitch), 2)},
+        "before": motion_figures(before, fps),
+    }  # fmt: skip
+    n = len(tracked)
     for mode in ("off", "auto"):
-        seq = locked(tracked, fps, FootLockOptions(mode=mode), planes, known)
+        seq = locked(tracked, fps, FootLockOptions(mode=mode), [plane] * n, [known] * n)
         out[mode] = motion_figures(seq, fps)
     return out
 

@@ -939,6 +939,14 @@ def bench_floor(args: argparse.Namespace) -> dict[str, Any]:
     return floor_main(args)
 
 
+def bench_motion(args: argparse.Namespace) -> dict[str, Any]:
+    """Foot sliding, stance speed, jitter and roots, with and without the foot lock
+    (`xnect_bench.motion`)."""
+    from xnect_bench.motion import main as motion_main
+
+    return motion_main(args)
+
+
 def bench_schedule(args: argparse.Namespace, estimator: Any = None) -> dict[str, Any]:
     """What the proposal schedule misses on a real video (``--video``, default vtest.avi)
     against every pass on every frame (`xnect_bench.schedule`)."""
@@ -988,6 +996,7 @@ BENCHES = {
     "sessions": bench_sessions,
     "stage3": bench_stage3,
     "floor": bench_floor,
+    "motion": bench_motion,
     "schedule": bench_schedule,
     "identity": bench_identity,
     "all": bench_all,
