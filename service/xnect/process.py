@@ -130,16 +130,18 @@ def stage3_tracker(
     ground: GroundPlane | None = None,
     floor: Any = None,
     foot_lock: str = "auto",
+    record: bool = False,
 ) -> SessionTracker:
     """The worker's Stage III tracker for a w × h video (intrinsics in px, else a horizontal
     field of view of fov_deg degrees; the floor given, else ``floor`` (a ``Floor`` a first
-    pass found), else found as it goes; foot_lock: the foot lock's mode)."""
+    pass found), else found as it goes; foot_lock: the foot lock's mode; record: keep the
+    people for ``Stage3Tracker.refined``)."""
     from xnect.wire import CameraIn, SessionOptions
     from xnect.worker.stage3 import make_tracker, resolve_camera
 
     w, h = size
     camera = resolve_camera(CameraIn(width=w, height=h, intrinsics=intrinsics), fov_deg)
-    return make_tracker(camera, ground, SessionOptions(), floor, foot_lock)
+    return make_tracker(camera, ground, SessionOptions(), floor, foot_lock, record)
 
 
 def output_format(out: str | None, fmt: str | None) -> str:
@@ -205,7 +207,7 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
             poses, floor = _find_floor(estimator, source, schedule, intrinsics, (w, h), fov,
                                        info.frame_count, progress)  # fmt: skip
         tracker = stage3_tracker(intrinsics, (w, h), settings.default_fov_deg, ground, floor,
-                                 foot_lock)  # fmt: skip
+                                 foot_lock, record=True)  # fmt: skip
         stream = PersonStream(schedule)
     else:
         from xnect.worker.stage3 import PerFrameTracker
@@ -214,17 +216,24 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         # photos: each on its own; --no-track video: every proposal pass on every frame
         stream = PersonStream(ScheduleOptions(every_frame=True), follow=not photos)
     bar = _progress(info.frame_count, progress)
-    history: list[list[object]] = []
+    results: list[FrameResult] = []  # a tracked video's, written once refined
     frames = iter_frames(source)
     try:
-        for result, tracked in frame_results(estimator, frames, stream, tracker, photos, poses):
-            if fmt == "jsonl":
-                out.write(result.model_dump_json(exclude_none=True) + "\n")
+        for result, _ in frame_results(estimator, frames, stream, tracker, photos, poses):
+            if track:
+                results.append(result.model_copy(update={"people": []}))
             else:
-                history.append(tracked)
+                out.write(result.model_dump_json(exclude_none=True) + "\n")
             bar.update(1)  # type: ignore[attr-defined]
     finally:
         bar.close()  # type: ignore[attr-defined]
+    history: list[list[Any]] = []
+    if track:  # the whole clip in view: its people refined (``tracking.refine``)
+        history = tracker.refined(info.fps or 30.0)  # type: ignore[attr-defined]
+        if fmt == "jsonl":
+            for result, people in zip(results, history, strict=True):
+                result.people = tracker.wire(people)  # type: ignore[attr-defined]
+                out.write(result.model_dump_json(exclude_none=True) + "\n")
     if fmt != "jsonl":
         written = _write_motion(args, fmt, history, info.fps or 30.0, character)
         print(json.dumps({fmt: [str(p) for p in written]}), file=sys.stderr)

@@ -5,14 +5,20 @@ After Stage III and the foot lock (``contacts.FootLock``) have run over the clip
 and per run of consecutive frames:
 
 1. **Zero-phase smoothing** of the fitted pose: θ's angles (unwrapped) and the world root
-   (as the foot lock placed it: on the floor, re-placements spread) through a Gaussian of
+   (as the foot lock placed it: on the floor, re-placements spread; a root height that jumps
+   for less than ``spike_s`` takes its running median, ``despike``) through a Gaussian of
    ``smooth_s`` seconds, forward and backward alike (no lag).
-2. **Feet between their plants**: each stance the foot lock found (a run of ``PLANTED``
-   frames) stands at one place, the median of where the lock held it; between two stances
-   whose frames all swing, the foot moves on one minimum-jerk path from the first place to the
-   next, raised by ``contacts.swing_point``'s lift (``swing_lift``, at most half the step's
-   length), and turns from the first foot's heading to the next's. (Live, the foot lock
-   steers a swing toward where the fitted foot is now: the target moves as the fit does.)
+2. **The gait** (``gait_states``): the stride advances with the distance walked (a walker's
+   stride at each speed, ``stride_length``), each foot standing for ``duty`` of it, the
+   right half a stride after the left, the stride's start the one that best matches how far
+   ahead of its hip each fitted foot is; standing still, both feet stand; a foot raised off
+   the floor is free. Each stance stands at one place, the median of the pose's own ankle over
+   it, moved as little as needed for the hip to reach it throughout (``reachable``; a stance
+   the body walks on beyond reach ends there); between two stances the foot moves on one
+   minimum-jerk path from the first place to the next, raised by ``contacts.swing_point``'s
+   lift (``swing_lift``, at most half the step's length), and turns from the first foot's
+   heading to the next's. (Live, the foot lock decides from the frames so far, and steers a
+   swing toward where the fitted foot is now: the target moves as the fit does.)
 3. **Reach**: the pelvis lowered where a planted foot is beyond the leg's reach (the need per
    frame, spread by a sliding maximum of ``drop_spread_s`` and smoothed the same way), then the
    legs solved onto the feet (``contacts.solve_legs``: two-bone IK and the ankle's aim, written
@@ -25,10 +31,10 @@ Frames before a track's first stance and after its last, and gaps in which a foo
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d, median_filter
 
 from xnect.tracking.camera import GroundPlane
 from xnect.tracking.contacts import (
@@ -64,7 +70,10 @@ class RefineOptions:
     swing_lift: the highest a foot is raised between two stances (metres at size 1; at most
     half the step). drop_spread_s: the pelvis's lowering holds for this long around a frame
     that needs it (seconds). duty: the share of its stride a walker's foot stands.
-    stand_speed: m/s under which a walker stands on both feet. feet: the foot lock's settings
+    stand_speed: m/s under which a walker stands on both feet. spike_s / spike_m: a root height
+    farther than spike_m metres from its median over ± spike_s seconds is a fit's glitch and
+    takes that median (``despike``). jump_s: a body floating over the floor for longer than
+    this is put on it (``ground_shift``; under it, at once). feet: the foot lock's settings
     (reach, heights)."""
 
     smooth_s: float = 0.05
@@ -72,6 +81,9 @@ class RefineOptions:
     drop_spread_s: float = 0.15
     duty: float = 0.6
     stand_speed: float = 0.15
+    spike_s: float = 1.0
+    spike_m: float = 0.2
+    jump_s: float = 0.5
     feet: FootLockOptions = field(default_factory=FootLockOptions)
 
 
@@ -86,6 +98,38 @@ def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
     if sigma <= 0 or len(x) < 2:
         return x.copy()
     return np.asarray(gaussian_filter1d(x, sigma, axis=0, mode="nearest"))
+
+
+def despike(x: np.ndarray, half: int, limit: float, frames: np.ndarray | None = None) -> np.ndarray:
+    """x (N,) with the values farther than ``limit`` from the median of those within ``half``
+    frames either side replaced by that median (a Hampel filter: a brief jump is taken out, a
+    lasting change — sitting down — is followed within ``half`` frames). frames (N,): the
+    values' frame numbers, where some frames are missing (default 0 … N−1)."""
+    if half < 1 or len(x) < 3:
+        return x.copy()
+    if frames is None:
+        med = median_filter(x, size=2 * half + 1, mode="nearest")
+    else:
+        lo = np.searchsorted(frames, frames - half, side="left")
+        hi = np.searchsorted(frames, frames + half, side="right")
+        med = np.array([np.median(x[a:b]) for a, b in zip(lo, hi, strict=True)])
+    return np.asarray(np.where(np.abs(x - med) > limit, med, x))
+
+
+def ground_shift(lowest: np.ndarray, root: np.ndarray, jump: int, tolerance: float) -> np.ndarray:
+    """How far (N,) metres to move a body up (+) or down (−) so that its lowest sole (N,)
+    metres above the floor is on it: when it is under the floor, up to where its root (N,)
+    heights stand usually (their median: a fit whose legs reach too far down keeps its
+    pelvis, the legs are solved onto the floor later), and when it floats more than
+    ``tolerance`` above it for longer than ``jump`` frames (a jump is shorter)."""
+    usual = float(np.median(root))
+    shift = np.where(lowest < 0.0, np.minimum(-lowest, np.maximum(usual - root, 0.0)), 0.0)
+    floats = np.concatenate([[False], lowest > tolerance, [False]])
+    edges = np.flatnonzero(np.diff(floats.astype(np.int8)))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        if b - a > jump:
+            shift[a:b] = -lowest[a:b]
+    return np.asarray(shift)
 
 
 def _stances(state: np.ndarray) -> list[tuple[int, int]]:
@@ -191,8 +235,9 @@ def foot_targets(
     state = state.copy()
     stances = []
     for a, b in _stances(state):  # each stance's place within reach of all its frames' hips
-        ankle, ok = reachable(np.median(ankles[a : b + 1], axis=0), hips[a : b + 1],
-                              reach[a : b + 1], drop)  # fmt: skip
+        place = np.median(ankles[a : b + 1], axis=0)
+        place[1] = ANKLE_HEIGHT * size  # flat on the floor
+        ankle, ok = reachable(place, hips[a : b + 1], reach[a : b + 1], drop)
         if not ok.all():  # the body walked on beyond the leg's reach: the foot lifts there
             last = a + int(np.flatnonzero(ok)[-1]) if ok.any() else a - 1
             state[last + 1 : b + 1] = SWING
@@ -244,10 +289,15 @@ def refine_clip(
             where.setdefault(p.id, []).append((i, k))
     for seen in where.values():
         frames = np.array([i for i, _ in seen])
+        # The root's height without its brief jumps, over the whole track (its runs apart by a
+        # few unseen frames are one walk for this)
+        heights = np.array([locked[i][k].world_joints[0, 1] for i, k in seen])
+        heights = despike(heights, round(options.spike_s * fps), options.spike_m, frames)
         for run in _runs(frames):
             at = [seen[r] for r in run]
             refined = _refine_run([fitted[i][k] for i, k in at], [locked[i][k] for i, k in at],
-                                  [planes[i] for i, _ in at], fps, options)  # fmt: skip
+                                  [planes[i] for i, _ in at], fps, options,
+                                  heights[run])  # fmt: skip
             for (i, k), person in zip(at, refined, strict=True):
                 out[i][k] = person
     return out
@@ -255,14 +305,20 @@ def refine_clip(
 
 def _refine_run(
     fitted: list[TrackedPerson], locked: list[TrackedPerson], planes: list[GroundPlane],
-    fps: float, options: RefineOptions,
+    fps: float, options: RefineOptions, heights: np.ndarray,
 ) -> list[TrackedPerson]:  # fmt: skip
-    """One track's consecutive frames (module doc, steps 1–3)."""
+    """One track's consecutive frames (module doc, steps 1–3); heights (N,): its root's
+    heights, despiked over the whole track."""
     sigma = options.smooth_s * fps
     theta = np.stack([p.dofs for p in fitted]).astype(np.float64)
     theta[:, _ANGLES] = _smooth(np.unwrap(theta[:, _ANGLES], axis=0), sigma)
+    # One skeleton over the run (the median of its frames' bones: the size the floor gave it
+    # can move a little from frame to frame)
     offsets = np.stack([p.bone_offsets for p in fitted]).astype(np.float64)
-    root = _smooth(np.stack([p.world_joints[0] for p in locked]).astype(np.float64), sigma)
+    offsets = np.broadcast_to(np.median(offsets, axis=0), offsets.shape).copy()
+    root = np.stack([p.world_joints[0] for p in locked]).astype(np.float64)
+    root[:, 1] = heights
+    root = _smooth(root, sigma)
     m = np.stack([world_from_camera(p) for p in fitted])  # (N, 3, 3)
     rel = forward_kinematics(theta, offsets).positions
     world = root[:, None] + np.einsum("nab,njb->nja", m, rel - rel[:, :1])
@@ -271,6 +327,11 @@ def _refine_run(
     soles = np.minimum(
         world[:, ANKLE, 1] - ANKLE_HEIGHT * size, world[:, TOE, 1] - TOE_HEIGHT * size
     )
+    shift = ground_shift(soles.min(axis=1), root[:, 1], round(options.jump_s * fps), 0.05 * size)
+    shift = _smooth(shift, max(sigma, 1.0))
+    root[:, 1] += shift
+    world[..., 1] += shift[:, None]
+    soles = soles + shift[:, None]
     state = gait_states(root, world[:, HIP], world[:, ANKLE], soles, fps, size, options)
     pose = forward_kinematics(theta, offsets)
     hinges = np.einsum("nab,nfb->nfa", m, pose.world[:, HIP][..., 0])  # (N, 2, 3) world
@@ -290,7 +351,11 @@ def _refine_run(
     horiz = np.linalg.norm((target - hips)[..., [0, 2]], axis=-1)
     vert = hips[..., 1] - target[..., 1]
     need = np.where(planted, vert - np.sqrt(np.maximum(reach**2 - horiz**2, 0.0)), 0.0)
-    need = np.clip(np.nan_to_num(need), 0.0, options.feet.max_drop * size).max(axis=1)
+    # A hip above a straight leg standing on its foot comes down whatever that takes; beyond
+    # that the pelvis bends the knees by at most max_drop.
+    above = np.where(planted, np.maximum(vert - reach, 0.0), 0.0)
+    need = np.minimum(np.nan_to_num(need), np.nan_to_num(above) + options.feet.max_drop * size)
+    need = np.maximum(need, 0.0).max(axis=1)
     spread = max(1, round(options.drop_spread_s * fps))
     drop = _smooth(maximum_filter1d(need, 2 * spread + 1, mode="nearest"), max(sigma, 1.0))
     world[..., 1] -= drop[:, None]
@@ -302,7 +367,14 @@ def _refine_run(
             target_toe[rows, feet], thigh[rows, feet], shin[rows, feet], hinge[rows, feet],
         )  # fmt: skip
     return [
-        with_pose(p, world[k], theta[k], planes[k], q.contacts, planted_state(state[k], planted[k]))
+        with_pose(
+            replace(p, bone_offsets=offsets[k]),
+            world[k],
+            theta[k],
+            planes[k],
+            q.contacts,
+            planted_state(state[k], planted[k]),
+        )
         for k, (p, q) in enumerate(zip(fitted, locked, strict=True))
     ]
 

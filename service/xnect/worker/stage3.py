@@ -125,10 +125,12 @@ class Stage3Tracker:
         options: SessionOptions,
         known_floor: Any = None,
         foot_lock: str = "auto",
+        record: bool = False,
     ):
         """known_floor: a ``tracking.floor.Floor`` known before the first frame (a clip's
         first pass); foot_lock: the mode when the session's options leave it
-        (``contacts.py``)."""
+        (``contacts.py``); record: keep every frame's people (as fitted and after the foot
+        lock) and floor, for ``refined`` (a clip's)."""
         from xnect.tracking.camera import Camera
         from xnect.tracking.camera import GroundPlane as Ground
         from xnect.tracking.contacts import FootLock, FootLockOptions
@@ -148,20 +150,44 @@ class Stage3Tracker:
         mode = options.foot_lock or foot_lock
         self._feet = FootLock(FootLockOptions(mode=mode))  # type: ignore[arg-type]
         self.max_people = options.max_people
+        self.mode = mode
+        self._record: tuple[list[Any], list[Any], list[Any]] | None = (
+            ([], [], []) if record else None
+        )
 
     def update(
         self, frame_bgr: np.ndarray, poses: FramePoses, timestamp_us: int
     ) -> tuple[list[PersonResult], list[Any]]:
-        tracked = list(self._tracker.update(frame_bgr, poses, timestamp_us))
+        fitted = list(self._tracker.update(frame_bgr, poses, timestamp_us))
         floor = self._tracker.floor
-        tracked = self._feet.apply(tracked, timestamp_us, floor.plane, floor.source != "default")
+        tracked = self._feet.apply(fitted, timestamp_us, floor.plane, floor.source != "default")
         people = self._to_wire(tracked)
         if self.max_people is not None and len(people) > self.max_people:
             keep = sorted(range(len(people)), key=lambda i: -people[i].score)[: self.max_people]
             keep.sort()
             people = [people[i] for i in keep]
             tracked = [tracked[i] for i in keep]
+            fitted = [fitted[i] for i in keep]
+        if self._record is not None:
+            for kept, value in zip(self._record, (fitted, tracked, floor.plane), strict=True):
+                kept.append(value)
         return people, tracked
+
+    def refined(self, fps: float) -> list[list[Any]]:
+        """Every recorded frame's people refined with the whole clip in view
+        (``tracking.refine``; as recorded when the foot lock is off)."""
+        if self._record is None:
+            raise RuntimeError("Stage3Tracker.refined: made without record=True")
+        fitted, locked, planes = self._record
+        if self.mode == "off":
+            return [list(f) for f in locked]
+        from xnect.tracking.refine import refine_clip
+
+        return refine_clip(fitted, locked, fps, planes)
+
+    def wire(self, people: list[Any]) -> list[PersonResult]:
+        """Tracked people (``TrackedPerson``) as the wire gives them."""
+        return self._to_wire(people)
 
     def floor(self) -> FloorResult | None:
         return self._floor_to_wire(self._tracker.floor)
@@ -210,9 +236,11 @@ def make_tracker(
     options: SessionOptions,
     floor: Any = None,
     foot_lock: str = "auto",
+    record: bool = False,
 ) -> SessionTracker:
     """One new tracker for one session or clip (floor: a floor known beforehand, a clip's
-    first pass; foot_lock: the worker's default mode)."""
+    first pass; foot_lock: the worker's default mode; record: a clip's, whose people are
+    refined at its end, ``Stage3Tracker.refined``)."""
     if options.tracking:
-        return Stage3Tracker(camera, ground, options, floor, foot_lock)
+        return Stage3Tracker(camera, ground, options, floor, foot_lock, record)
     return PerFrameTracker(options.max_people)
