@@ -358,6 +358,7 @@ def _refine_run(
     need = np.maximum(need, 0.0).max(axis=1)
     spread = max(1, round(options.drop_spread_s * fps))
     drop = _smooth(maximum_filter1d(need, 2 * spread + 1, mode="nearest"), max(sigma, 1.0))
+    drop = np.maximum(drop, need)  # never short of what a planted foot needs
     world[..., 1] -= drop[:, None]
     active = np.isfinite(target[..., 0])
     rows, feet = np.nonzero(active)
