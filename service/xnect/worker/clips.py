@@ -13,8 +13,10 @@ by a killed worker go back to ``queued`` and run again from the first frame.
 A tracked clip without a given floor is read twice: the first pass (Stage I–III, nothing
 written) finds the floor over the whole clip and keeps each frame's Stage I/II poses; the
 second runs Stage III afresh on those poses, on that floor from the first frame (the foot lock
-on), and writes the results. The second pass takes ``SECOND_PASS_BATCH`` times as many frames
-a step (no models run), and the progress counts both passes.
+on). The second pass takes ``SECOND_PASS_BATCH`` times as many frames a step (no models run),
+and the progress counts both passes. A tracked clip's people are then refined with the whole
+clip in view (``tracking.refine``) and its results written, on a thread of its own (seconds
+of work that live sessions do not wait for); the job is done when that is over.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import threading
 import time
 import zipfile
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -52,6 +55,7 @@ log = logging.getLogger("xnect.clips")
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
 SECOND_PASS_BATCH = 4  # the second pass runs Stage III alone: this many times clip_batch a step
+FINISH_WAIT_S = 0.02  # a step waits this long for a clip's finishing thread (live frames wait)
 MOTION_NAME = "result_motion.npz"
 BVH_ZIP_NAME = "result_bvh.zip"  # what clips finished before MOTION_NAME kept
 EXTENSIONS = {"bvh": "bvh", "glb": "glb", "vrma": "vrma", "fbx": "fbx"}
@@ -397,6 +401,10 @@ class _Run:
     first_pass_frames: int = 0
     camera: CameraSpec | None = None
     options: SessionOptions | None = None
+    # A tracked clip's results wait for the whole clip (``Stage3Tracker.refined``): each
+    # frame's result without its people, until the end; then the finishing thread.
+    results: list[FrameResult] | None = None
+    finishing: Future[None] | None = None
 
 
 class ClipRunner:
@@ -419,6 +427,7 @@ class ClipRunner:
         self.batch = batch
         self.default_fov_deg = default_fov_deg
         self.current: _Run | None = None
+        self._finisher = ThreadPoolExecutor(1, "xnect-clip-finish")
         self._idle_checked = 0.0
         self._has_queued = True
 
@@ -450,6 +459,9 @@ class ClipRunner:
                 self.store.fail(row.id, f"cannot start: {exc}")
                 return
         run = self.current
+        if run.finishing is not None:
+            self._finished(run)
+            return
         if self.store.get(run.row.id) is None:  # deleted while running
             self._close(run, keep=False)
             return
@@ -480,8 +492,10 @@ class ClipRunner:
         # over the whole clip, so that the results stand on it from the first frame.
         finding = options.tracking and ground is None
         first = options.model_copy(update={"foot_lock": "off"}) if finding else options
+        record = options.tracking and not finding  # the writing pass's tracker keeps them
+        tracker = self.make_tracker(camera, ground, first, record=record)
         return _Run(
-            row=row, cap=cap, tracker=self.make_tracker(camera, ground, first), out=out,
+            row=row, cap=cap, tracker=tracker, out=out, results=[] if record else None,
             stream=self.make_stream(options),
             width=row.width or 0, height=row.height or 0, fps=row.video_fps or 30.0,
             started=time.monotonic(), history=[], ids=set(), finding_floor=finding,
@@ -538,8 +552,11 @@ class ClipRunner:
                 frame=run.index, timestamp_us=ts, width=w, height=h, people=people,
                 floor=run.tracker.floor(),
             )  # fmt: skip
-            run.out.write(result.model_dump_json(exclude_none=True) + "\n")
-            run.history.append(tracked)
+            if run.results is not None:  # written refined, at the end
+                run.results.append(result.model_copy(update={"people": []}))
+            else:
+                run.out.write(result.model_dump_json(exclude_none=True) + "\n")
+                run.history.append(tracked)
             run.ids.update(int(pp.id) for pp in people if pp.id is not None)
             run.index += 1
         done = (run.first_pass_frames + run.index) // 2 if second else run.index
@@ -565,7 +582,8 @@ class ClipRunner:
         assert run.camera is not None and run.options is not None
         run.cap, run.finding_floor = cap, False
         run.first_pass_frames, run.index, run.last_ts = run.index, 0, -1
-        run.tracker = self.make_tracker(run.camera, None, run.options, known)
+        run.tracker = self.make_tracker(run.camera, None, run.options, known, record=True)
+        run.results = []
 
     def _fps(self, run: _Run) -> float | None:
         elapsed = time.monotonic() - run.started
@@ -573,15 +591,52 @@ class ClipRunner:
         return round(done / 2 / elapsed, 3) if elapsed > 0 and done else None
 
     def _finish(self, run: _Run) -> None:
+        """The last frame is read: a tracked clip's people are refined and written on a
+        thread of their own (seconds of work the live sessions should not wait for;
+        ``_finished`` marks the job done when it is over), another's results are done."""
+        run.cap.release()
+        if run.results is None:
+            self._write_out(run)
+            self._done(run)
+            return
+        run.finishing = self._finisher.submit(self._write_refined, run)
+
+    def _write_refined(self, run: _Run) -> None:
+        """The clip's people refined with the whole clip in view, each frame's result written
+        with them, and their motions (on the finishing thread)."""
+        assert run.results is not None
+        history = run.tracker.refined(run.fps)  # type: ignore[attr-defined]
+        for result, people in zip(run.results, history, strict=True):
+            result.people = run.tracker.wire(people)  # type: ignore[attr-defined]
+            run.out.write(result.model_dump_json(exclude_none=True) + "\n")
+        run.history = history
+        self._write_out(run)
+
+    def _write_out(self, run: _Run) -> None:
         folder = self.store.folder(run.row.id)
         run.out.flush()
         os.fsync(run.out.fileno())
         run.out.close()
-        run.cap.release()
-        self.current = None
         if any(run.history):
             write_motions(run.history, run.fps, folder / MOTION_NAME)
         durable_replace(folder / (JSONL_NAME + PARTIAL), folder / JSONL_NAME)
+
+    def _finished(self, run: _Run) -> None:
+        """The finishing thread of the current job: done (or failed) once it is over."""
+        assert run.finishing is not None
+        try:
+            run.finishing.result(timeout=FINISH_WAIT_S)
+        except TimeoutError:
+            return
+        except Exception as exc:
+            log.exception("clip %s failed", run.row.id)
+            self._close(run, keep=False)
+            self.store.fail(run.row.id, f"writing the results failed: {exc}")
+            return
+        self._done(run)
+
+    def _done(self, run: _Run) -> None:
+        self.current = None
         self.store.finish(run.row.id, run.index, self._fps(run), len(run.ids))
         log.info(
             "clip done", extra={"clip": run.row.id, "frames": run.index, "fps": self._fps(run)}
@@ -600,6 +655,9 @@ class ClipRunner:
         run = self.current
         if run is None:
             return
+        if run.finishing is not None:  # its writing is under way: let it end first
+            with contextlib.suppress(Exception):
+                run.finishing.result(timeout=60)
         self._close(run, keep=False)
         if self.store.get(run.row.id) is not None:
             self.store.requeue(run.row.id)
