@@ -3,11 +3,16 @@ VMC4UE (Unreal) receive motion (default target 127.0.0.1:39539, the Marionette p
 
 One bundle per frame, for one chosen person (by id, or the nearest to the camera)::
 
-    /VMC/Ext/OK       (int) loaded=1 (int) calibration state=3 (calibrated)
-                      (int) calibration mode=0 (normal) (int) tracking status (1 ok, 0 lost)
+    /VMC/Ext/OK       (int) loaded=1 (int) calibration state: 3 calibrated (the floor is
+                      found or given), 2 calibrating (the floor is still the default: the
+                      avatar is held on it meanwhile) (int) calibration mode=0 (normal)
+                      (int) tracking status (1 ok, 0 lost)
     /VMC/Ext/T        (float) seconds since the bridge started
     /VMC/Ext/Root/Pos (string) "root" (float) p.x p.y p.z (float) q.x q.y q.z q.w
     /VMC/Ext/Bone/Pos (string) HumanBodyBones name (float) p.x p.y p.z (float) q.x q.y q.z q.w
+    /XNect/Ext/Foot   (string) "LeftFoot" | "RightFoot" (int) 1 planted, 0 not
+                      (float) contact probability (xnect's own address; VMC receivers ignore
+                      what they do not know), one per foot when the server sent contacts
 
 Bone positions and rotations are local (relative to the parent bone), as Unity's
 ``Transform.localPosition`` / ``localRotation`` of a humanoid whose rest pose is a T-pose with
@@ -76,6 +81,9 @@ from xnect_client.rotations import RotationSolver, matrix_to_quaternion, quatern
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 39539
 CALIBRATED = 3
+CALIBRATING = 2
+FOOT_ADDRESS = "/XNect/Ext/Foot"
+FOOT_BONES = {"left": "LeftFoot", "right": "RightFoot"}
 
 
 def unity_axes(mirror: bool) -> np.ndarray:
@@ -187,6 +195,8 @@ class VmcPose:
     bone_names: tuple[str, ...]
     bone_positions: np.ndarray
     bone_rotations: np.ndarray
+    feet: tuple[tuple[str, bool, float], ...] = ()
+    """(bone name, planted, probability) of each foot, avatar sides (mirrored with the pose)."""
 
     def __post_init__(self) -> None:
         k = len(self.bone_names)
@@ -252,12 +262,16 @@ def person_to_vmc(
         )
     else:
         root = np.zeros(3)
+    sides = {"left": "RightFoot", "right": "LeftFoot"} if bones.mirror else FOOT_BONES
+    feet = tuple((sides[c.foot], c.state == "planted", c.probability)
+                 for c in person.contacts or ())  # fmt: skip
     return VmcPose(
         root_position=root,
         root_rotation=np.array([0.0, 0.0, 0.0, 1.0]),
         bone_names=bones.bone_names,
         bone_positions=bones.local_positions.copy(),
         bone_rotations=local_q,
+        feet=feet,
     )
 
 
@@ -315,12 +329,14 @@ def _message(address: str, *args: tuple[str | int | float, str]) -> OscMessageBu
     return msg
 
 
-def build_bundle(pose: VmcPose | None, t: float) -> OscBundle:
-    """The OSC bundle of one frame (OK, T, then Root/Pos and Bone/Pos when a pose is given)."""
+def build_bundle(pose: VmcPose | None, t: float, calibrated: bool = True) -> OscBundle:
+    """The OSC bundle of one frame (OK, T, then Root/Pos, Bone/Pos and the feet when a pose
+    is given); calibrated False: the floor is still the server's default (state 2)."""
     bundle = OscBundleBuilder(IMMEDIATELY)
     tracking = 1 if pose is not None else 0
+    state = CALIBRATED if calibrated else CALIBRATING
     bundle.add_content(
-        _message("/VMC/Ext/OK", (1, "i"), (CALIBRATED, "i"), (0, "i"), (tracking, "i")).build()
+        _message("/VMC/Ext/OK", (1, "i"), (state, "i"), (0, "i"), (tracking, "i")).build()
     )
     bundle.add_content(_message("/VMC/Ext/T", (float(t), "f")).build())
     if pose is not None:
@@ -330,6 +346,11 @@ def build_bundle(pose: VmcPose | None, t: float) -> OscBundle:
             pose.bone_names, pose.bone_positions, pose.bone_rotations, strict=True
         ):
             bundle.add_content(_transform("/VMC/Ext/Bone/Pos", name, p, q).build())
+        for name, planted, probability in pose.feet:
+            foot: list[tuple[str | int | float, str]] = [
+                (name, "s"), (int(planted), "i"), (float(probability), "f"),
+            ]  # fmt: skip
+            bundle.add_content(_message(FOOT_ADDRESS, *foot).build())
     return bundle.build()
 
 
@@ -384,7 +405,8 @@ class VmcSender:
     def send(self, result: FrameResult) -> VmcPose | None:
         """Send the chosen person of `result` (or a 'tracking lost' OK); returns its pose."""
         pose = self.pose_of(result)
-        self._udp.send(build_bundle(pose, time.monotonic() - self._t0))  # one datagram
+        calibrated = result.floor is None or result.floor.source != "default"
+        self._udp.send(build_bundle(pose, time.monotonic() - self._t0, calibrated))  # one datagram
         self.sent += 1
         return pose
 

@@ -292,6 +292,46 @@ def test_bundles_arrive_at_a_real_osc_server(
     assert np.allclose(second["LeftUpperArm"][4:8], [0, 0, 0, 1], atol=1e-6)
 
 
+def test_feet_and_the_floor_state_reach_a_real_osc_server(
+    skeleton: SkeletonInfo, osc_server: tuple[int, Received]
+) -> None:
+    """Each foot's contact goes as /XNect/Ext/Foot (avatar sides, mirrored with the pose), and
+    /VMC/Ext/OK says 2 (calibrating) while the server's floor is still the default, 3 once
+    it is found."""
+    from xnect_client.models import FloorResult, FootContact
+
+    port, received = osc_server
+    person = make_person(pose_theta(), pid=1)
+    person.contacts = [FootContact(foot="left", state="planted", probability=0.9),
+                       FootContact(foot="right", state="swing", probability=0.2)]  # fmt: skip
+    floor = {"normal": [0.0, -1.0, 0.0], "height_m": 1.5, "pitch_deg": 0.0, "roll_deg": 0.0,
+             "confidence": 0.0, "camera_position": [0.0, 1.5, 0.0],
+             "camera_rotation": [0.0, 0.0, 1.0, 0.0]}  # fmt: skip
+    frames = [
+        FrameResult(
+            frame=i,
+            timestamp_us=i * 33_000,
+            width=640,
+            height=480,
+            people=[person],
+            floor=FloorResult(**floor, source=source),
+        )  # fmt: skip
+        for i, source in enumerate(["default", "estimated"])
+    ]
+    with VmcSender(skeleton, "127.0.0.1", port) as sender:
+        for f in frames:
+            sender.send(f)
+    with VmcSender(skeleton, "127.0.0.1", port, mirror=True) as sender:
+        sender.send(frames[1])
+    assert received.event.wait(5.0), f"only {received.datagrams} datagrams arrived"
+    msgs = received.messages
+    assert [a[1] for addr, a in msgs if addr == "/VMC/Ext/OK"] == [2, 3, 3]
+    feet = [a for addr, a in msgs if addr == "/XNect/Ext/Foot"]
+    assert [(f[0], f[1]) for f in feet] == [("LeftFoot", 1), ("RightFoot", 0)] * 2 + [
+        ("RightFoot", 1), ("LeftFoot", 0)]  # fmt: skip
+    assert feet[0][2] == pytest.approx(0.9) and feet[1][2] == pytest.approx(0.2)
+
+
 def test_nearest_person_is_chosen_and_ids_are_honoured(skeleton: SkeletonInfo) -> None:
     far = make_person(pose_theta(), pid=7)
     near = make_person(pose_theta(left_shoulder_ry=1.2), pid=3)
