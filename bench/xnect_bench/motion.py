@@ -1,6 +1,7 @@
 """Motion-quality benchmark (``xnect bench motion``): do the feet stay planted, is the motion
-smooth, do roots stay put — with the foot lock (``FootLockOptions(mode="auto")``, the default)
-beside the motion as fitted (``mode="off"``), on the same Stage III output in one run.
+smooth, do roots stay put — on the same Stage III output in one run: the motion as fitted
+(``off``), with the live foot lock (``auto``, ``FootLockOptions``) and refined with the whole
+clip in view as clips are written (``clip``, ``tracking.refine``).
 
 Figures (WHAM's and GVHMR's units where they have one):
 
@@ -50,6 +51,7 @@ from xnect.tracking.kinematics import (
     forward_kinematics,
     rest_lengths,
 )
+from xnect.tracking.refine import refine_clip
 from xnect.tracking.tracker import TrackedPerson, Tracker
 
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
@@ -279,8 +281,11 @@ def synthetic(
         truth_world = ground.to_world(joints)
         result: dict[str, Any] = {"camera_height_m": height, "camera_pitch_deg": pitch,
                                   "floor_found_at": tracker.floor_found_at}  # fmt: skip
-        for mode in ("off", "auto"):
-            seq = locked(tracked, fps, FootLockOptions(mode=mode), planes, known)[start:]
+        runs = {mode: locked(tracked, fps, FootLockOptions(mode=mode), planes, known)
+                for mode in ("off", "auto")}  # fmt: skip
+        runs["clip"] = refine_clip(tracked, runs["auto"], fps, planes)
+        for mode, frames_of in runs.items():
+            seq = frames_of[start:]
             truth = _truth_by_id(seq, contact[start:])
             figures = motion_figures(seq, fps, truth)
             figures.update(contact_scores(seq, truth))
@@ -315,8 +320,9 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     """Stage I–III over the video as ``xnect process`` runs it, in three ways on the same
     Stage I/II poses: ``before`` (one pass, the floor found as the clip goes, no foot lock:
     the code before the foot lock), ``off`` (two passes: Stage III again on the floor the
-    first found, from the first frame; no foot lock) and ``auto`` (that, with the foot
-    lock: what ``xnect process`` writes)."""
+    first found, from the first frame; no foot lock), ``auto`` (that, with the foot lock, as
+    a live stream has it) and ``clip`` (that refined with the whole clip in view: what
+    ``xnect process`` and clip jobs write)."""
     from xnect.media import iter_frames, probe
     from xnect.pipeline.schedule import PersonStream, ScheduleOptions
 
@@ -347,9 +353,11 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
         "before": motion_figures(before, fps),
     }  # fmt: skip
     n = len(tracked)
-    for mode in ("off", "auto"):
-        seq = locked(tracked, fps, FootLockOptions(mode=mode), [plane] * n, [known] * n)
-        out[mode] = motion_figures(seq, fps)
+    live = locked(tracked, fps, FootLockOptions(mode="auto"), [plane] * n, [known] * n)
+    off = locked(tracked, fps, FootLockOptions(mode="off"), [plane] * n, [known] * n)
+    out["off"] = motion_figures(off, fps)
+    out["auto"] = motion_figures(live, fps)
+    out["clip"] = motion_figures(refine_clip(tracked, live, fps, [plane] * n), fps)
     return out
 
 

@@ -315,7 +315,7 @@ def test_feet_and_the_floor_state_reach_a_real_osc_server(
             height=480,
             people=[person],
             floor=FloorResult(**floor, source=source),
-        )  # fmt: skip
+        )
         for i, source in enumerate(["default", "estimated"])
     ]
     with VmcSender(skeleton, "127.0.0.1", port) as sender:
