@@ -25,7 +25,8 @@ solution says, the knee's hinge angle, and the ankle's two angles aimed at the t
 angles are written back into θ (``dofs``) within the joint limits, and the whole skeleton is
 posed again by forward kinematics, so joints, rotations and θ stay one pose. Where a planted
 foot is out of the leg's reach (thigh + shin × ``reach``), the pelvis is lowered, by at most
-``max_drop``, through a low-pass of ``drop_s`` seconds (the body does not bob).
+``max_drop``, easing off through a low-pass of ``drop_s`` seconds (the body does not bob),
+never short of what a planted foot needs.
 
 **Contact probability** (per foot, on the wire beside the state): exp(−½ (h⁺/σ_h)²) ·
 exp(−½ (v/σ_v)²) of the fitted sole's height h above the floor and its speed v over the floor.
@@ -548,7 +549,7 @@ class FootLock:
             # The lowering follows what the planted feet need through a low-pass of
             # drop_s seconds (rising and easing off alike), so the body does not bob.
             a = 1.0 - math.exp(-dt[i] / opt.drop_s) if dt[i] > 0 else 1.0
-            s.drop = float(s.drop + a * (drop[i] - s.drop))
+            s.drop = float(max(s.drop + a * (drop[i] - s.drop), drop[i]))  # never short
             drop[i] = s.drop
         world = world.copy()
         world[..., 1] -= drop[:, None]
