@@ -264,6 +264,12 @@ def foot_targets(
                                   height)  # fmt: skip
         turn = smoothstep(s)[:, None]
         target_toe[gap] = target[gap] + t0 + turn * (t1 - t0)
+    # Other swinging frames (before the first stance, after the last, beside a free one): the
+    # pose's own foot, not under the floor.
+    rest = (state == SWING) & ~np.isfinite(target[:, 0])
+    target[rest], target_toe[rest] = ankles[rest], toes[rest]
+    target[:, 1] = np.maximum(target[:, 1], ANKLE_HEIGHT * size)
+    target_toe[:, 1] = np.maximum(target_toe[:, 1], TOE_HEIGHT * size)
     return target, target_toe, hinge, state == PLANTED
 
 
@@ -347,6 +353,14 @@ def _refine_run(
     target_toe = np.stack([t[1] for t in targets], axis=1)
     hinge = np.stack([t[2] for t in targets], axis=1)
     planted = np.stack([t[3] for t in targets], axis=1)  # (N, 2)
+    # A walker is never in the air: where no stance holds (one the body walked on beyond
+    # reach ended early), the lower foot comes down to the floor.
+    sole = np.minimum(target[..., 1] - ANKLE_HEIGHT * size, target_toe[..., 1] - TOE_HEIGHT * size)
+    air = ~planted.any(axis=1) & np.isfinite(sole).any(axis=1)
+    lowest = np.min(np.where(np.isfinite(sole), sole, np.inf), axis=1)
+    down = np.where(air, lowest, 0.0)[:, None]
+    target[..., 1] -= down
+    target_toe[..., 1] -= down
     # The pelvis lowered where a planted foot is out of reach (spread and smoothed).
     horiz = np.linalg.norm((target - hips)[..., [0, 2]], axis=-1)
     vert = hips[..., 1] - target[..., 1]
