@@ -70,17 +70,19 @@ class RefineOptions:
     swing_lift: the highest a foot is raised between two stances (metres at size 1; at most
     half the step). drop_spread_s: the pelvis's lowering holds for this long around a frame
     that needs it (seconds). duty: the share of its stride a walker's foot stands.
-    stand_speed: m/s under which a walker stands on both feet. spike_s / spike_m: a root height
-    farther than spike_m metres from its median over ± spike_s seconds is a fit's glitch and
-    takes that median (``despike``). jump_s: a body floating over the floor for longer than
-    this is put on it (``ground_shift``; under it, at once). feet: the foot lock's settings
-    (reach, heights)."""
+    stand_speed: m/s under which a walker stands on both feet. stride_scales: the walker's
+    stride is ``stride_length`` times the one of these that fits the fitted legs best.
+    spike_s / spike_m: a root height farther than spike_m metres from its median over
+    ± spike_s seconds is a fit's glitch and takes that median (``despike``). jump_s: a body
+    floating over the floor for longer than this is put on it (``ground_shift``; under it, at
+    once). feet: the foot lock's settings (reach, heights)."""
 
     smooth_s: float = 0.05
     swing_lift: float = 0.1
     drop_spread_s: float = 0.15
     duty: float = 0.6
     stand_speed: float = 0.15
+    stride_scales: tuple[float, ...] = (0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.17, 1.25)
     spike_s: float = 1.0
     spike_m: float = 0.2
     jump_s: float = 0.5
@@ -163,12 +165,13 @@ def gait_states(
     whose root (N, 3), hips and ankles (N, 2, 3) (world, smoothed) and soles' heights (N, 2)
     are known over the clip.
 
-    The stride advances with the distance walked (``stride_length`` at each speed); each foot
-    stands for ``duty`` of its stride, the right half a stride after the left; the stride's
-    start is the one whose template (``gait_template``) best matches how far ahead of its hip
-    each fitted foot is (a fit whose legs walk sets it; one whose legs do not leaves it
-    free). Frames slower than ``stand_speed`` stand on both feet; a foot whose fitted sole is
-    more than ``feet.support_height`` off the floor is free (as fitted)."""
+    The stride advances with the distance walked (``stride_length`` at each speed, times one of
+    ``stride_scales``); each foot stands for ``duty`` of its stride, the right half a stride
+    after the left; the scale and the stride's start are the ones whose template
+    (``gait_template``) best matches how far ahead of its hip each fitted foot is (a fit whose
+    legs walk sets it; one whose legs do not leaves it free). Frames slower than ``stand_speed``
+    stand on both feet; a foot whose fitted sole is more than ``feet.support_height`` off the
+    floor is free (as fitted)."""
     n = len(root)
     velocity = np.gradient(root[:, [0, 2]], axis=0) * fps if n > 1 else np.zeros((n, 2))
     speed = np.linalg.norm(velocity, axis=1)
@@ -184,14 +187,15 @@ def gait_states(
         heading = np.tile([0.0, 1.0], (n, 1))
     phase = np.cumsum(np.where(moving, speed / stride_length(speed, size), 0.0)) / fps
     ahead = np.einsum("nfa,na->nf", (ankles - hips)[..., [0, 2]], heading)  # (N, 2) metres
-    grid = np.linspace(0.0, 1.0, 48, endpoint=False)
     w = moving[:, None].astype(float)
     sides = np.array([0.0, 0.5])  # the right foot half a stride after the left
-    fit = [
-        np.sum(w * ahead * gait_template(phase[:, None] + g + sides, options.duty)) for g in grid
-    ]
-    start = grid[int(np.argmax(fit))]
-    stride = np.mod(phase[:, None] + start + sides, 1.0)
+    best, stride = -np.inf, np.mod(phase[:, None] + sides, 1.0)
+    for scale in options.stride_scales:  # the walker's own stride, near the usual one
+        for start in np.linspace(0.0, 1.0, 48, endpoint=False):
+            at = np.mod(phase[:, None] / scale + start + sides, 1.0)
+            fit = float(np.sum(w * ahead * gait_template(at, options.duty)))
+            if fit > best:
+                best, stride = fit, at
     state = np.where((stride < options.duty) | ~moving[:, None], PLANTED, SWING)
     return np.where(np.abs(soles) > options.feet.support_height * size, FREE, state)
 
