@@ -7,7 +7,8 @@ Figures (WHAM's and GVHMR's units where they have one):
 
 - ``fs_mm``: foot sliding, mm per 30 fps frame: the mean displacement of a toe between
   consecutive frames in which it is in contact (synthetic: the true contacts; video: within
-  5 cm of the floor in both frames), scaled to a 30 fps frame (× fps / 30).
+  5 cm of the floor in both frames), scaled to a 30 fps frame (× fps / 30)
+  (``tracking.quality``, as clip summaries report it).
 - ``stance_toe_speed_m_s``: median speed of each frame's lower toe (the stance foot of a walk).
 - ``jitter_m_s3``: mean over joints and frames of the third difference of the world joints
   (|p(t+1) − 3p(t) + 3p(t−1) − p(t−2)| × fps³).
@@ -51,12 +52,12 @@ from xnect.tracking.kinematics import (
     forward_kinematics,
     rest_lengths,
 )
+from xnect.tracking.quality import foot_sliding, jitter
 from xnect.tracking.refine import refine_clip
 from xnect.tracking.tracker import TrackedPerson, Tracker
 
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
 W, H = 1280, 720
-CONTACT_HEIGHT = 0.05  # metres: a toe this near the floor is in contact (video)
 Frames = Sequence[Sequence[TrackedPerson]]
 
 
@@ -91,16 +92,11 @@ def motion_figures(
         toes = world[:, TOE]  # (N, 2, 3)
         consecutive = np.diff(idx) == 1
         move = np.linalg.norm(np.diff(toes, axis=0), axis=-1)  # (N-1, 2)
-        touch = toes[..., 1] <= CONTACT_HEIGHT if contacts is None else contacts[pid]
-        both = touch[1:] & touch[:-1] & consecutive[:, None]
-        slides += list(move[both] * 1000.0 * fps / 30.0)
+        slides += list(foot_sliding(world, idx, fps, None if contacts is None else contacts[pid]))
         lower = np.argmin(toes[..., 1], axis=1)  # (N,)
         lower_move = move[np.arange(len(move)), lower[1:]]
         stance += list(lower_move[consecutive] * fps)
-        if len(idx) >= 4:
-            run4 = (idx[3:] - idx[:-3]) == 3
-            third = world[3:] - 3 * world[2:-1] + 3 * world[1:-2] - world[:-3]
-            jerk += list(np.linalg.norm(third, axis=-1)[run4].ravel() * fps**3)
+        jerk += list(jitter(world, idx, fps))
         root = world[:, 0]
         step = np.linalg.norm(np.diff(root, axis=0), axis=-1)
         steps += int(np.sum(step[consecutive] > 0.5))

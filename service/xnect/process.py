@@ -229,7 +229,12 @@ def run(args: argparse.Namespace, out: IO[str]) -> int:
         bar.close()  # type: ignore[attr-defined]
     history: list[list[Any]] = []
     if track:  # the whole clip in view: its people refined (``tracking.refine``)
+        from xnect.tracking.quality import clip_summary
+
         history = tracker.refined(info.fps or 30.0)  # type: ignore[attr-defined]
+        floor_state = getattr(tracker, "floor_state", None)
+        summary = clip_summary(history, info.fps or 30.0, floor_state)
+        print(json.dumps({"summary": summary}), file=sys.stderr)
         if fmt == "jsonl":
             for result, people in zip(results, history, strict=True):
                 result.people = tracker.wire(people)  # type: ignore[attr-defined]

@@ -377,6 +377,40 @@ class StreamError(BaseModel):
 ClipState = Literal["queued", "running", "done", "failed"]
 
 
+class PersonSummary(BaseModel):
+    """One tracked person of a clip (``tracking.quality``)."""
+
+    id: int
+    first_frame: int
+    last_frame: int
+    seconds: float = Field(..., description="from the first frame seen to the last")
+    frames_seen: int
+    fs_mm: float | None = Field(
+        default=None, description="foot sliding: a toe's move on the floor, mm per 30 fps frame"
+    )
+    jitter_m_s3: float | None = Field(default=None, description="joints' third difference")
+    uncertain_root_frames: int = Field(..., description="frames whose root is uncertain")
+
+
+class FloorSummary(BaseModel):
+    source: Literal["default", "estimated", "given"]
+    camera_height_m: float
+    pitch_deg: float
+    roll_deg: float
+    confidence: float
+
+
+class ClipSummary(BaseModel):
+    """The quality of a done clip's motion (``tracking.quality.clip_summary``)."""
+
+    frames: int
+    fps: float
+    people: list[PersonSummary]
+    fs_mm: float | None = Field(default=None, description="foot sliding over everyone, mm")
+    jitter_m_s3: float | None = None
+    floor: FloorSummary | None = None
+
+
 class ClipPublic(BaseModel):
     """A clip job as `GET /v1/clips/{id}` reports it."""
 
@@ -396,6 +430,9 @@ class ClipPublic(BaseModel):
     created_us: int
     updated_us: int
     result_url: str
+    summary: ClipSummary | None = Field(
+        default=None, description="done: people, seconds each, the floor, foot sliding, jitter"
+    )
 
 
 class ClipCreated(ClipPublic):

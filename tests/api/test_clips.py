@@ -259,3 +259,38 @@ def test_clip_without_tracking_gives_per_frame_jsonl_and_no_bvh(
         r = http.post("/v1/clips", content=path.read_bytes(), params={"ground_plane": bad})
         assert r.status_code == 422 and "HEIGHT,PITCH[,ROLL]" in r.json()["detail"], r.text
     http.delete(f"/v1/clips/{clip['id']}", headers=token)
+
+
+def test_a_clip_without_its_floor_stands_on_the_floor_it_finds_from_the_first_frame(
+    http: httpx.Client, server: LiveServer, vtest_avi: Path, tmp_path: Path
+) -> None:
+    """The worker reads the clip twice (the first pass finds the floor over the whole clip):
+    every result, the first included, is on that floor; every person has contacts; the done
+    clip carries its quality summary (people, seconds, the floor, foot sliding, jitter)."""
+    path = write_clip(tmp_path / "walkers.avi", video_frames(vtest_avi, 80))
+    clip = upload(http, path)
+    info = wait_state(http, clip["id"], lambda c: c["state"] == "done", timeout=400)
+    result = http.get(f"/v1/clips/{clip['id']}/result", headers={"X-Clip-Token": clip["token"]})
+    rows = [json.loads(line) for line in result.text.splitlines()]
+    assert len(rows) == 80
+    assert {r["floor"]["source"] for r in rows} == {"estimated"}
+    assert all(r["floor"] == rows[0]["floor"] for r in rows)
+    people = [p for r in rows for p in r["people"]]
+    assert people and all(len(p["contacts"]) == 2 for p in people)
+    summary = info["summary"]
+    assert summary["frames"] == 80 and summary["floor"]["source"] == "estimated"
+    assert summary["floor"]["camera_height_m"] == pytest.approx(
+        rows[0]["floor"]["height_m"], abs=1e-3
+    )
+    ids = {p["id"] for p in people}
+    assert {p["id"] for p in summary["people"]} == ids
+    for p in summary["people"]:
+        seen = [r["frame"] for r in rows for q in r["people"] if q["id"] == p["id"]]
+        assert (p["first_frame"], p["last_frame"], p["frames_seen"]) == (
+            seen[0],
+            seen[-1],
+            len(seen),
+        )
+    print(f"summary: {len(ids)} people, FS {summary['fs_mm']} mm, jitter "
+          f"{summary['jitter_m_s3']} m/s^3, floor {summary['floor']}")  # fmt: skip
+    assert summary["fs_mm"] is not None and summary["fs_mm"] < 20

@@ -283,7 +283,8 @@ def _add_person(b: GltfBuilder, person: PersonMotion, names: Sequence[str], fps:
         NORMAL=b.accessor(boxes.normals.astype(np.float32), target=gl.ARRAY_BUFFER),
         JOINTS_0=b.accessor(np.pad(boxes.joints[:, None], ((0, 0), (0, 3))).astype(np.uint8),
                             target=gl.ARRAY_BUFFER),
-        WEIGHTS_0=b.accessor(np.tile(np.array([1, 0, 0, 0], np.float32), (v, 1)), target=gl.ARRAY_BUFFER),
+        WEIGHTS_0=b.accessor(np.tile(np.array([1, 0, 0, 0], np.float32), (v, 1)),
+                             target=gl.ARRAY_BUFFER),
     )  # fmt: skip
     b.gltf.materials.append(gl.Material(
         name=tag, pbrMetallicRoughness=gl.PbrMetallicRoughness(

@@ -41,11 +41,18 @@ import cv2
 import numpy as np
 
 from xnect.export.rigs import Rig
-from xnect.files import PARTIAL, durable_replace
+from xnect.files import PARTIAL, atomic_text, durable_replace
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.security import new_token
-from xnect.wire import CameraIn, ClipState, FrameResult, GroundPlane, SessionOptions
+from xnect.wire import (
+    CameraIn,
+    ClipState,
+    ClipSummary,
+    FrameResult,
+    GroundPlane,
+    SessionOptions,
+)
 from xnect.worker.metrics import Metrics
 from xnect.worker.registry import now_us
 from xnect.worker.stage3 import CameraSpec, SessionTracker, resolve_camera
@@ -54,6 +61,7 @@ log = logging.getLogger("xnect.clips")
 
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
+SUMMARY_NAME = "summary.json"
 SECOND_PASS_BATCH = 4  # the second pass runs Stage III alone: this many times clip_batch a step
 FINISH_WAIT_S = 0.02  # a step waits this long for a clip's finishing thread (live frames wait)
 MOTION_NAME = "result_motion.npz"
@@ -343,6 +351,23 @@ def write_motions(history: list[list[Any]], fps: float, out: Path) -> int:
     return len(motions)
 
 
+def write_summary(history: list[list[Any]], fps: float, floor: Any, out: Path) -> None:
+    """The clip's quality summary (``tracking.quality.clip_summary``) at ``out``, JSON."""
+    from xnect.tracking.quality import clip_summary
+
+    summary = ClipSummary.model_validate(clip_summary(history, fps, floor))
+    with atomic_text(out) as fh:
+        fh.write(summary.model_dump_json() + "\n")
+
+
+def read_summary(folder: Path) -> ClipSummary | None:
+    """A done clip's summary (None: not written, as by workers before it)."""
+    try:
+        return ClipSummary.model_validate_json((folder / SUMMARY_NAME).read_text("utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
 def export_name(fmt: str, rig: str | None, person: int | None, people: int) -> str:
     """The file an export is kept in: ``export_<fmt>_<rig>_<person>.<ext>`` (``default``,
     ``all`` where not chosen); a BVH of several people is a zip."""
@@ -619,6 +644,8 @@ class ClipRunner:
         run.out.close()
         if any(run.history):
             write_motions(run.history, run.fps, folder / MOTION_NAME)
+            write_summary(run.history, run.fps, getattr(run.tracker, "floor_state", None),
+                          folder / SUMMARY_NAME)  # fmt: skip
         durable_replace(folder / (JSONL_NAME + PARTIAL), folder / JSONL_NAME)
 
     def _finished(self, run: _Run) -> None:

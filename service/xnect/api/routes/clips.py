@@ -27,6 +27,7 @@ from xnect.wire import (
     ClipCreated,
     ClipList,
     ClipPublic,
+    ClipSummary,
     ErrorBody,
     GroundPlane,
     Intrinsics,
@@ -42,6 +43,7 @@ from xnect.worker.clips import (
     bvh_payload,
     export_result,
     probe_video,
+    read_summary,
 )
 
 router = APIRouter(prefix="/v1/clips", tags=["clips"], dependencies=[ApiKey])
@@ -55,7 +57,7 @@ ERRORS: dict[int | str, dict[str, object]] = {
 }
 
 
-def clip_public(row: ClipRow, request: Request) -> ClipPublic:
+def clip_public(row: ClipRow, request: Request, summary: ClipSummary | None = None) -> ClipPublic:
     base = str(request.base_url).rstrip("/")
     return ClipPublic(
         id=row.id, state=row.state, reason=row.reason, filename=row.filename, bytes=row.bytes,
@@ -63,7 +65,7 @@ def clip_public(row: ClipRow, request: Request) -> ClipPublic:
         frames_total=row.frames_total, frames_done=row.frames_done,
         progress=round(row.progress, 4), fps=row.fps, people=row.people,
         created_us=row.created_us, updated_us=row.updated_us,
-        result_url=f"{base}/v1/clips/{row.id}/result",
+        result_url=f"{base}/v1/clips/{row.id}/result", summary=summary,
     )  # fmt: skip
 
 
@@ -208,8 +210,11 @@ def list_clips(services: ServicesDep, request: Request) -> ClipList:
 def get_clip(
     clip_id: Annotated[str, Path(max_length=64)], services: ServicesDep, request: Request
 ) -> ClipPublic:
-    """State (queued/running/done/failed with reason), progress and processing speed."""
-    return clip_public(_row(services, clip_id), request)
+    """State (queued/running/done/failed with reason), progress and processing speed; once
+    done, the quality summary (people, seconds each, the floor, foot sliding, jitter)."""
+    row = _row(services, clip_id)
+    summary = read_summary(services.clips.folder(row.id)) if row.state == "done" else None
+    return clip_public(row, request, summary)
 
 
 @router.get(
