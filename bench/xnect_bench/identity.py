@@ -200,13 +200,15 @@ def tracked(
     fps: float,
     changes: dict[str, Any] | None = None,
     fov_deg: float = 60.0,
+    foot_lock: str = "auto",
 ) -> Iterator[tuple[Truth, list[Any]]]:
     """Stage III over recorded poses (the worker's tracker; ``changes``: TrackerOptions
-    fields to set, e.g. ``{"coast_s": 1.5}``): each frame's truth and tracked people."""
+    fields to set, e.g. ``{"coast_s": 1.5}``; ``foot_lock``: its mode, ``"off"`` for the
+    fit alone): each frame's truth and tracked people."""
     from xnect.process import stage3_tracker
 
     h, w = bg.shape[:2]
-    tracker = stage3_tracker(None, (w, h), fov_deg)
+    tracker = stage3_tracker(None, (w, h), fov_deg, foot_lock=foot_lock)
     if changes:
         inner = tracker._tracker  # type: ignore[attr-defined]
         inner.options = replace(inner.options, **changes)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import sys
 import threading
@@ -204,6 +205,7 @@ def cmd_upload(args: argparse.Namespace) -> int:
             f"--out {out}: JSON lines hold every person on our skeleton; --rig and --person "
             f"are for the motion files ({motion})"
         )
+    character, bone_map = _character_of(args, fmt, out)
     intrinsics = _parse_floats(args.intrinsics, 4, "--intrinsics")
     ground = None
     if args.ground_plane is not None:
@@ -223,6 +225,13 @@ def cmd_upload(args: argparse.Namespace) -> int:
                                       tracking=not args.no_track, progress=on_bytes,
                                       ground_plane=ground)  # fmt: skip
         _log(f"clip {clip.id} {clip.state}")
+        if character is not None:  # checked by the worker at once; a bad one: nothing kept
+            try:
+                kept = client.put_character(clip.id, clip.token, character, bone_map)
+            except Exception:
+                client.delete_clip(clip.id, clip.token)
+                raise
+            _log(f"character {kept['name']}: {kept['bones']} humanoid bones")
         with tqdm(total=clip.frames_total, unit="frame", desc="process", file=sys.stderr,
                   disable=args.quiet) as bar:  # fmt: skip
 
@@ -233,7 +242,8 @@ def cmd_upload(args: argparse.Namespace) -> int:
 
             final = client.wait_clip(clip.id, timeout=args.timeout, progress=on_clip)
         paths = client.download_clip(clip.id, clip.token, out, fmt, rig=args.rig,
-                                     person=args.person)  # fmt: skip
+                                     person=args.person,
+                                     character=character is not None)  # fmt: skip
     _log(
         f"{final.frames_done} frames, {final.people} people"
         + (f", {final.fps:.1f} fps" if final.fps else "")
@@ -241,6 +251,32 @@ def cmd_upload(args: argparse.Namespace) -> int:
         + ", ".join(map(str, paths))
     )
     return 0
+
+
+def _character_of(
+    args: argparse.Namespace, fmt: str, out: Path
+) -> tuple[Path | None, dict[str, str] | None]:
+    """--character FILE and --bone-map FILE, checked before anything is uploaded."""
+    if args.character is None:
+        if args.bone_map is not None:
+            raise ValueError("--bone-map: it names a character's bones; give --character too")
+        return None, None
+    if fmt not in ("glb", "fbx") or args.rig is not None:
+        raise ValueError(f"--character: the character is written as .glb or .fbx on its own "
+                         f"bones (no --rig), not {out}")  # fmt: skip
+    path = Path(args.character)
+    if not path.is_file():
+        raise ValueError(f"--character {path}: no such file")
+    bone_map = None
+    if args.bone_map is not None:
+        try:
+            loaded = json.loads(Path(args.bone_map).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--bone-map {args.bone_map}: {exc}") from exc
+        if not isinstance(loaded, dict):
+            raise ValueError(f"--bone-map {args.bone_map}: expected a JSON object")
+        bone_map = {str(k): str(v) for k, v in loaded.items()}
+    return path, bone_map
 
 
 def _results(args: argparse.Namespace, client: Client) -> Iterator[FrameResult]:
@@ -406,6 +442,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="that person's id only (.vrma: default the one seen longest)",
     )
+    p.add_argument(
+        "--character",
+        default=None,
+        metavar="AVATAR.glb|.vrm",
+        help="your own humanoid (GLB or VRM): --out .glb/.fbx is it with the motion on its "
+        "bones (the person seen longest unless --person)",
+    )
+    p.add_argument("--bone-map", default=None, metavar="MAP.json",
+                   help="--character: humanoid bone (or xnect joint) → its bone name")  # fmt: skip
     p.add_argument("--fov", type=float, default=None)
     p.add_argument("--intrinsics", default=None)
     p.add_argument(

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import io
+import json
 import time
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
@@ -269,6 +270,11 @@ class Client:
     def get_clip(self, clip_id: str) -> ClipPublic:
         return ClipPublic.model_validate(self._request("GET", f"/v1/clips/{clip_id}").json())
 
+    def delete_clip(self, clip_id: str, token: str | None) -> None:
+        """Remove a clip job, its upload, its character and its results."""
+        headers = {"X-Clip-Token": token} if token else {}
+        self._request("DELETE", f"/v1/clips/{clip_id}", headers=headers)
+
     def wait_clip(
         self,
         clip_id: str,
@@ -290,24 +296,50 @@ class Client:
                 raise TimeoutError(f"clip {clip_id} is {clip.state} after {timeout} s")
             time.sleep(poll_s)
 
+    def put_character(
+        self, clip_id: str, token: str | None, path: str | Path,
+        bone_map: dict[str, str] | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        """Upload your own humanoid character (a GLB or VRM file) for a clip: its motion then
+        comes on the character's bones (``download_clip(..., character=True)``). The server
+        checks it at once: `HTTPError` (422) naming the humanoid bones it misses. bone_map:
+        humanoid bone (or xnect joint) → the character's bone name, for bones not found by
+        name."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"character {path}: no such file")
+        headers = {"Content-Type": "model/gltf-binary"}
+        if token:
+            headers["X-Clip-Token"] = token
+        params: dict[str, Any] = {"filename": path.name}
+        if bone_map:
+            params["bone_map"] = json.dumps(bone_map)
+        response = self._request("PUT", f"/v1/clips/{clip_id}/character", params=params,
+                                 content=path.read_bytes(), headers=headers)  # fmt: skip
+        body: dict[str, Any] = response.json()
+        return body
+
     def clip_result(
         self, clip_id: str, token: str | None, format: str = "jsonl", *,
-        rig: str | None = None, person: int | None = None,
+        rig: str | None = None, person: int | None = None, character: bool = False,
     ) -> httpx.Response:  # fmt: skip
         """A finished clip's result in ``format`` (``xnect_client.formats.FORMATS``), on
-        ``rig``'s bone names, of ``person`` only, as the server answers it."""
+        ``rig``'s bone names, of ``person`` only (character: on the uploaded character's own
+        bones, ``put_character``), as the server answers it."""
         headers = {"X-Clip-Token": token} if token else {}
         params: dict[str, Any] = {"format": format}
         if rig is not None:
             params["rig"] = rig
         if person is not None:
             params["person"] = person
+        if character:
+            params["character"] = "true"
         return self._request("GET", f"/v1/clips/{clip_id}/result", params=params,
                              headers=headers, timeout=600.0)  # fmt: skip
 
     def download_clip(
         self, clip_id: str, token: str | None, out: str | Path, format: str | None = None, *,
-        rig: str | None = None, person: int | None = None,
+        rig: str | None = None, person: int | None = None, character: bool = False,
     ) -> list[Path]:  # fmt: skip
         """Save a finished clip's motion in the format `out`'s suffix names (unless given;
         ``xnect_client.formats``: .jsonl, .bvh, .zip, .glb, .vrma, .fbx), on `rig`'s bone
@@ -317,7 +349,8 @@ class Client:
         before asking anything."""
         out = Path(out)
         fmt = format or format_of(out)
-        response = self.clip_result(clip_id, token, fmt, rig=rig, person=person)
+        response = self.clip_result(clip_id, token, fmt, rig=rig, person=person,
+                                    character=character)  # fmt: skip
         body = response.content
         is_zip = response.headers.get("content-type", "").startswith("application/zip")
         zip_out = out.suffix.lower() == ".zip"

@@ -117,6 +117,9 @@ class Settings(BaseSettings):
     )
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections close after, s")
     max_clip_bytes: int = Field(512 * 1024 * 1024, ge=1024, description="largest upload, bytes")
+    max_character_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="largest character (GLB/VRM) upload, bytes"
+    )
     clip_batch: int = Field(4, ge=1, description="clip frames per step between live batches")
     foot_lock: Literal["auto", "off"] = Field(
         "auto", description="planted feet held and legs solved to reach them (auto), or off"

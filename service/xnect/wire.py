@@ -435,6 +435,14 @@ class ClipPublic(BaseModel):
     )
 
 
+class CharacterPublic(BaseModel):
+    """A character uploaded to a clip (``PUT /v1/clips/{id}/character``)."""
+
+    name: str
+    bytes: int
+    bones: int = Field(..., description="humanoid bones found on it")
+
+
 class ClipCreated(ClipPublic):
     token: str = Field(..., description="send as X-Clip-Token header or ?token=")
 

@@ -115,7 +115,9 @@ def test_a_new_track_s_first_frames_shake_less_when_refined(pool, estimator) -> 
 
     def young_jitter(refine: bool) -> float:
         """Median joint acceleration (mm per frame²) of the track's frames 2-10."""
-        out = identity.tracked(poses, [walker], bg, FPS, {"young_refine": refine})
+        # the fit itself (the foot lock, which solves the legs afresh, off)
+        out = identity.tracked(poses, [walker], bg, FPS, {"young_refine": refine},
+                               foot_lock="off")  # fmt: skip
         joints = [np.asarray(ps[0].joints_3d) for _, ps in out if ps]
         rel = np.stack([j - j[:1] for j in joints])
         acc = np.linalg.norm(rel[2:11] - 2 * rel[1:10] + rel[:9], axis=-1).mean(axis=-1)

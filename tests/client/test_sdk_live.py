@@ -236,7 +236,9 @@ def test_cli_vmc_forwards_a_live_session(server: LiveServer, frames: list[np.nda
         osc.server_close()
     assert code == [0]
     oks = [a for addr, a in messages if addr == "/VMC/Ext/OK"]
-    assert len(oks) == 10 and all(a[:3] == (1, 3, 0) for a in oks)
+    # loaded, calibrating (2: the session's floor still the default, the first seconds of a
+    # live stream) or calibrated (3), normal mode
+    assert len(oks) == 10 and all(a[0] == 1 and a[1] in (2, 3) and a[2] == 0 for a in oks)
     bones = [a for addr, a in messages if addr == "/VMC/Ext/Bone/Pos"]
     assert sum(a[3] for a in oks) > 0 and bones, "no tracked person reached the VMC receiver"
     assert {a[0] for a in bones} >= {"Hips", "Spine", "Head", "LeftUpperArm", "RightLowerLeg"}

@@ -337,10 +337,10 @@ def test_clip_page_plays_the_motion_beside_the_video(
     assert all(re.fullmatch(r"#[0-9a-f]{6}", p["color"]) for p in people)
     assert len({p["color"] for p in people}) == min(len(people), 8)
     assert (note == "") == (mode == "video"), note
-    if kind == "webm":
+    if kind == "webm":  # the summary put in its place by the test
         assert quality and "uncertain frames" in table[0] and "0.012" in table[0], table
-    else:
-        assert not quality
+    else:  # the worker's own (tracking.quality.clip_summary): a row a person
+        assert quality and "uncertain root frames" in table[0] and "fs mm" in table[0], table
     # figures in the 3D view, posed differently at the two frames
     coloured = skeleton_pixels(canvas_a), skeleton_pixels(canvas_b)
     assert min(coloured) > 300, coloured

@@ -22,6 +22,7 @@ of work that live sessions do not wait for); the job is done when that is over.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import secrets
@@ -41,7 +42,7 @@ import cv2
 import numpy as np
 
 from xnect.export.rigs import Rig
-from xnect.files import PARTIAL, atomic_text, durable_replace
+from xnect.files import PARTIAL, atomic_path, atomic_text, durable_replace
 from xnect.pipeline.schedule import PersonStream
 from xnect.pipeline.types import FramePoses, PoseEstimator, StageTimings
 from xnect.security import new_token
@@ -62,6 +63,8 @@ log = logging.getLogger("xnect.clips")
 INPUT_NAME = "input"
 JSONL_NAME = "result.jsonl"
 SUMMARY_NAME = "summary.json"
+CHARACTER_NAME = "character.glb"  # a user's character (GLB or VRM), PUT .../character
+CHARACTER_INFO = "character.json"  # its name, size, humanoid bones found, bone map
 SECOND_PASS_BATCH = 4  # the second pass runs Stage III alone: this many times clip_batch a step
 FINISH_WAIT_S = 0.02  # a step waits this long for a clip's finishing thread (live frames wait)
 MOTION_NAME = "result_motion.npz"
@@ -368,30 +371,77 @@ def read_summary(folder: Path) -> ClipSummary | None:
         return None
 
 
-def export_name(fmt: str, rig: str | None, person: int | None, people: int) -> str:
+def export_name(
+    fmt: str, rig: str | None, person: int | None, people: int, character: bool = False
+) -> str:
     """The file an export is kept in: ``export_<fmt>_<rig>_<person>.<ext>`` (``default``,
-    ``all`` where not chosen); a BVH of several people is a zip."""
+    ``all`` where not chosen; ``character`` in place of the rig for the uploaded character's
+    own GLB/FBX); a BVH of several people is a zip."""
     ext = "zip" if fmt == "bvh" and person is None and people > 1 else EXTENSIONS[fmt]
-    return f"export_{fmt}_{rig or 'default'}_{'all' if person is None else person}.{ext}"
+    kind = "character" if character else rig or "default"
+    return f"export_{fmt}_{kind}_{'all' if person is None else person}.{ext}"
 
 
-def export_result(folder: Path, fmt: str, rig: Rig | None, person: int | None) -> tuple[Path, str]:
+def check_character(data: bytes, name: str, bone_map: str | None) -> dict[str, Any]:
+    """A character upload (GLB or VRM bytes, its file name, a bone-map JSON or None) read and
+    its humanoid found (``export.retarget``): the file's details, or ValueError in one line
+    (not a glTF binary, a bad bone map, the humanoid bones it misses)."""
+    from xnect.export.retarget import humanoid_map, parse_bone_map, read_character
+
+    mapping = parse_bone_map(bone_map, "bone_map") if bone_map else None
+    character = read_character(data, name)
+    bones = humanoid_map(character, mapping)
+    return {"name": name, "bytes": len(data), "bones": len(bones), "bone_map": mapping}
+
+
+def store_character(folder: Path, data: bytes, details: dict[str, Any]) -> None:
+    """Keep a checked character (``check_character``) in the clip's folder, written whole,
+    and drop the exports made with the one before."""
+    with atomic_path(folder / CHARACTER_NAME) as part:
+        part.write_bytes(data)
+    with atomic_text(folder / CHARACTER_INFO) as fh:
+        fh.write(json.dumps(details) + "\n")
+    for old in folder.glob("export_*_character_*"):
+        old.unlink(missing_ok=True)
+
+
+def stored_character(folder: Path) -> tuple[bytes, dict[str, Any]] | None:
+    """The clip's character and its details, or None when none was uploaded."""
+    try:
+        details: dict[str, Any] = json.loads((folder / CHARACTER_INFO).read_text("utf-8"))
+        return (folder / CHARACTER_NAME).read_bytes(), details
+    except (OSError, ValueError):
+        return None
+
+
+def export_result(
+    folder: Path, fmt: str, rig: Rig | None, person: int | None, character: bool = False
+) -> tuple[Path, str]:
     """A finished clip's motion as ``fmt`` (``export.formats.write_motion``: BVH one file
     when one person is given or tracked, else a zip with index.json), built from its
     ``MOTION_NAME`` the first time and kept in the folder. Returns the file and the name to
     download it as (``person_<id>.bvh``, ``<clip>_bvh.zip``, ``<clip>[_person_<id>].glb``…).
     ExportError (one line) when it cannot be written (an unknown person, FBX without
     Blender, ...)."""
-    from xnect.export.formats import load_motions, select_people, write_motion
+    from xnect.export.formats import ExportError, load_motions, select_people, write_motion
 
     motions = load_motions(folder / MOTION_NAME)
     chosen = select_people(motions, person)
-    name = export_name(fmt, rig, person, len(chosen))
+    name = export_name(fmt, rig, person, len(chosen), character)
     path = folder / name
+    body: bytes | None = None
+    details: dict[str, Any] = {}
+    if character:
+        kept = stored_character(folder)
+        if kept is None:
+            raise ExportError("no character uploaded: PUT /v1/clips/{id}/character first")
+        body, details = kept
     if not path.is_file():
         build = Path(tempfile.mkdtemp(prefix="export_", suffix=PARTIAL, dir=folder))
         try:  # concurrent requests each build in a folder of their own; the last rename wins
-            write_motion(fmt, motions, build / name, rig=rig, person=person)
+            write_motion(fmt, motions, build / name, rig=rig, person=person, character=body,
+                         character_name=details.get("name", ""),
+                         bone_map=details.get("bone_map"))  # fmt: skip
             (build / name).replace(path)
         finally:
             shutil.rmtree(build, ignore_errors=True)
@@ -485,7 +535,12 @@ class ClipRunner:
                 return
         run = self.current
         if run.finishing is not None:
-            self._finished(run)
+            try:
+                self._finished(run)
+            except Exception as exc:  # marking it done failed (a full disk): failed, said why
+                log.exception("clip %s failed", run.row.id)
+                self.current = None
+                self.store.fail(run.row.id, f"finishing failed: {exc}")
             return
         if self.store.get(run.row.id) is None:  # deleted while running
             self._close(run, keep=False)

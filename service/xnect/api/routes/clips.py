@@ -24,6 +24,7 @@ from xnect.media import preview_jpeg
 from xnect.security import same_secret
 from xnect.wire import (
     CameraIn,
+    CharacterPublic,
     ClipCreated,
     ClipList,
     ClipPublic,
@@ -41,9 +42,12 @@ from xnect.worker.clips import (
     ClipError,
     ClipRow,
     bvh_payload,
+    check_character,
     export_result,
     probe_video,
     read_summary,
+    store_character,
+    stored_character,
 )
 
 router = APIRouter(prefix="/v1/clips", tags=["clips"], dependencies=[ApiKey])
@@ -244,8 +248,13 @@ def clip_result(
         Rig | None, Query(description="bone names (bvh: xnect, glb/fbx: mixamo by default)")
     ] = None,
     person: Annotated[int | None, Query(ge=0, description="that person's id only")] = None,
+    character: Annotated[
+        bool, Query(description="glb/fbx: the character uploaded to .../character, driven")
+    ] = False,
 ) -> Response:
-    """The motion of a finished clip (needs the clip token), in ``format``."""
+    """The motion of a finished clip (needs the clip token), in ``format``; with
+    ``character``, the user's own character (``PUT /v1/clips/{id}/character``) with the
+    motion on its own bones (the person seen longest unless ``person``)."""
     row = _owned_row(request, services, clip_id)
     if row.state != "done":
         detail = f"clip {clip_id} is {row.state}"
@@ -265,6 +274,16 @@ def clip_result(
         return FileResponse(
             folder / JSONL_NAME, media_type=MEDIA_TYPES["jsonl"], filename=f"{clip_id}.jsonl"
         )
+    if character and (format not in ("glb", "fbx") or rig is not None):
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            "character: a character is written as glb or fbx, on its own bones (no rig)",
+        )
+    if character and stored_character(folder) is None:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"clip {clip_id}: no character uploaded (PUT /v1/clips/{clip_id}/character)",
+        )
     if not (folder / MOTION_NAME).is_file():
         return _without_motion(services, row, format, rig, person)
     if format == "fbx" and (problem := fbx_available()) is not None:
@@ -272,7 +291,7 @@ def clip_result(
     from xnect.export.fbx import BlenderMissingError, FbxError
 
     try:
-        path, name = export_result(folder, format, rig, person)
+        path, name = export_result(folder, format, rig, person, character)
     except BlenderMissingError as exc:
         raise HTTPException(status.HTTP_501_NOT_IMPLEMENTED, f"clip {clip_id}: {exc}") from exc
     except FbxError as exc:
@@ -309,6 +328,63 @@ def _without_motion(
     elif services.tracker_kind != "stage3":
         why = "this worker runs without Stage III (no joint rotations)"
     raise HTTPException(status.HTTP_409_CONFLICT, f"clip {row.id}: no {format.upper()} ({why})")
+
+
+@router.put(
+    "/{clip_id}/character",
+    response_model=CharacterPublic,
+    responses={
+        **ERRORS,
+        411: {"model": ErrorBody, "description": "empty upload"},
+        413: {"model": ErrorBody, "description": "over XNECT_MAX_CHARACTER_BYTES"},
+        422: {"model": ErrorBody, "description": "not a GLB/VRM, or no humanoid it can name"},
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "description": "the character's GLB or VRM file as the raw request body",
+            "content": {t: {"schema": {"type": "string", "format": "binary"}}
+                        for t in ("model/gltf-binary", "application/octet-stream")},
+        }
+    },
+)  # fmt: skip
+async def put_character(
+    clip_id: Annotated[str, Path(max_length=64)],
+    request: Request,
+    services: ServicesDep,
+    filename: Annotated[str | None, Query(max_length=255)] = None,
+    bone_map: Annotated[
+        str | None,
+        Query(max_length=16384, description="JSON: humanoid bone (or xnect joint) → its bone"),
+    ] = None,
+) -> CharacterPublic:
+    """The user's own humanoid character (GLB or VRM, needs the clip token), for the clip's
+    motion on its bones (``GET .../result?format=glb&character=true``): checked at once (its
+    humanoid found from the VRM extension or the Mixamo, Unity, Rigify, UE5 names, or
+    ``bone_map``), a 422 naming the bones it misses otherwise; it replaces the one before."""
+    row = _owned_row(request, services, clip_id)
+    limit = services.settings.max_character_bytes
+    refuse_declared(request, limit, "character")
+    data = bytearray()
+    async for chunk in limited_chunks(request, limit, "character"):
+        data += chunk
+    if not data:
+        raise HTTPException(status.HTTP_411_LENGTH_REQUIRED, "empty upload: expected a GLB/VRM")
+    name = filename or "character.glb"
+    try:
+        details = await asyncio.to_thread(check_character, bytes(data), name, bone_map)
+    except ValueError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)[:1000]) from exc
+    folder = services.clips.folder(row.id)
+    try:
+        await asyncio.to_thread(store_character, folder, bytes(data), details)
+    except OSError as exc:
+        if disk_full(exc):
+            raise HTTPException(
+                status.HTTP_507_INSUFFICIENT_STORAGE, "the worker's disk is full"
+            ) from exc
+        raise
+    return CharacterPublic(name=name, bytes=len(data), bones=details["bones"])
 
 
 @router.delete(
