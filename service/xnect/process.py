@@ -287,15 +287,19 @@ def _read_character(args: argparse.Namespace) -> tuple[bytes, str, dict[str, str
         data = Path(path).read_bytes()
     except OSError as exc:
         raise InputError(f"--character {path}: cannot be read ({exc.strerror})") from exc
+    from xnect.export.retarget import humanoid_map, parse_bone_map, read_character
+
     bone_map = None
     if getattr(args, "bone_map", None):
-        from xnect.export.retarget import parse_bone_map
-
         try:
             bone_map = parse_bone_map(Path(args.bone_map).read_text(encoding="utf-8"),
                                       args.bone_map)  # fmt: skip
         except (OSError, ValueError) as exc:
             raise InputError(f"--bone-map {args.bone_map}: {exc}") from exc
+    try:  # its humanoid found before the clip is processed: a bad character fails at once
+        humanoid_map(read_character(data, Path(path).name), bone_map)
+    except ValueError as exc:
+        raise InputError(f"--character {path}: {exc}") from exc
     return data, Path(path).name, bone_map
 
 

@@ -148,3 +148,23 @@ def test_blender_imports_the_clip_as_armatures_on_the_floor(glb: Path, tmp_path:
           f"{max(lows):+.3f} m")  # fmt: skip
     assert max(s[1] for s in spans) >= FRAMES - 30  # the armatures cover the clip
     assert all(-0.1 <= low <= 0.1 for low in lows)
+
+
+def test_a_character_without_a_humanoid_is_refused_at_once(
+    clip: Path, model_cache: Path | None, tmp_path: Path
+) -> None:
+    import pygltflib
+
+    chain = pygltflib.GLTF2(
+        scene=0, scenes=[pygltflib.Scene(nodes=[0])],
+        nodes=[pygltflib.Node(name="root", children=[1]), pygltflib.Node(name="tip")],
+    )  # fmt: skip
+    avatar = tmp_path / "chain.glb"
+    avatar.write_bytes(b"".join(chain.save_to_bytes()))
+    out = tmp_path / "mine.glb"
+    done = run_xnect("process", str(clip), "--out", str(out), "--character", str(avatar),
+                     model_cache=model_cache)  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip().splitlines()[-1]
+    assert "--character" in line and "hips" in line and "Traceback" not in done.stderr
+    assert not out.exists() and not list(tmp_path.glob("*.partial"))
