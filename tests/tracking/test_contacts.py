@@ -25,6 +25,7 @@ from xnect.tracking.contacts import (
     FootLock,
     FootLockOptions,
     aim_ankle,
+    quaternion_matrix,
     smoothstep,
     sole_heights,
     swing_point,
@@ -106,6 +107,12 @@ def test_swing_path_starts_and_ends_still_on_its_ends_and_lifts_between() -> Non
     speed = np.linalg.norm(np.diff(path, axis=0), axis=1)
     assert speed[0] < 0.1 * speed.max() and speed[-1] < 0.1 * speed.max()
     assert smoothstep(np.array([0.0, 0.5, 1.0])).tolist() == [0.0, 0.5, 1.0]
+
+
+def test_quaternion_matrix_is_scipys() -> None:
+    q = Rotation.random(20, random_state=1).as_quat()
+    got = np.stack([quaternion_matrix(v) for v in q])
+    np.testing.assert_allclose(got, Rotation.from_quat(q).as_matrix(), atol=1e-12)
 
 
 def test_sole_heights_of_a_flat_foot_on_the_floor_are_zero() -> None:

@@ -659,11 +659,19 @@ def size_of(person: TrackedPerson) -> float:
 def world_from_camera(person: TrackedPerson) -> np.ndarray:
     """(3, 3) the rotation taking this person's camera-frame vectors to the world frame: its
     root's world rotation times the inverse of its camera-frame one."""
-    from scipy.spatial.transform import Rotation
-
-    w = Rotation.from_quat(person.world_root_rotation).as_matrix()
-    c = Rotation.from_quat(person.rotations[0]).as_matrix()
+    w = quaternion_matrix(np.asarray(person.world_root_rotation, np.float64))
+    c = quaternion_matrix(np.asarray(person.rotations[0], np.float64))
     return np.asarray(w @ c.T)
+
+
+def quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """A unit quaternion (4,) x, y, z, w → its rotation matrix (3, 3) (normalised first)."""
+    x, y, z, w = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
 
 
 def with_pose(
