@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +55,15 @@ from xnect.tracking.kinematics import (
 )
 from xnect.tracking.quality import foot_sliding, jitter
 from xnect.tracking.refine import refine_clip
-from xnect.tracking.tracker import TrackedPerson, Tracker
+from xnect.tracking.tracker import TrackedPerson, Tracker, TrackerOptions
+from xnect.worker.stage3 import UNFILTERED
 
 VTEST = Path("/usr/share/doc/opencv-doc/examples/data/vtest.avi")
 W, H = 1280, 720
 Frames = Sequence[Sequence[TrackedPerson]]
+# A clip's Stage III, as `xnect process` and clip jobs run it: its inputs not 1€-filtered
+# (the refinement smooths with no lag).
+CLIP_OPTIONS = replace(TrackerOptions(), filter_2d=UNFILTERED, filter_3d=UNFILTERED)
 
 
 def _tracks(frames: Frames) -> dict[int, tuple[np.ndarray, list[TrackedPerson]]]:
@@ -257,8 +262,8 @@ def synthetic(
         j3d = rel / size[None, :, None, None] + rng.normal(0, 0.02, rel.shape)
         j3d[:, :, 0] = 0.0
         img = np.full((H, W, 3), 90, np.uint8)
-        tracker = Tracker(cam)
-        tracked, planes, known = [], [], []
+        tracker, clip_tracker = Tracker(cam), Tracker(cam, CLIP_OPTIONS)
+        tracked, clip_fitted, planes, known, clip_planes = [], [], [], [], []
         for i in range(frames):
             lo, hi = j2d[i].min(axis=1), j2d[i].max(axis=1)
             poses = FramePoses(
@@ -273,13 +278,16 @@ def synthetic(
             tracked.append(tracker.update(img, poses, 1 + round(i * 1e6 / fps)))
             planes.append(tracker.floor.plane)
             known.append(tracker.floor.source != "default")
+            clip_fitted.append(clip_tracker.update(img, poses, 1 + round(i * 1e6 / fps)))
+            clip_planes.append(clip_tracker.floor.plane)
         start = frames // 3  # after the floor settles
         truth_world = ground.to_world(joints)
         result: dict[str, Any] = {"camera_height_m": height, "camera_pitch_deg": pitch,
                                   "floor_found_at": tracker.floor_found_at}  # fmt: skip
         runs = {mode: locked(tracked, fps, FootLockOptions(mode=mode), planes, known)
                 for mode in ("off", "auto")}  # fmt: skip
-        runs["clip"] = refine_clip(tracked, runs["auto"], fps, planes)
+        clip_live = locked(clip_fitted, fps, FootLockOptions(), clip_planes, known)
+        runs["clip"] = refine_clip(clip_fitted, clip_live, fps, clip_planes)
         for mode, frames_of in runs.items():
             seq = frames_of[start:]
             truth = _truth_by_id(seq, contact[start:])
@@ -335,9 +343,13 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
         poses.append(stream.estimate(estimator, frame.image))
         before.append(tracker.update(frame.image, poses[-1], frame.timestamp_us))
     floor = tracker.floor
-    second = Tracker(cam, floor=floor if floor.source == "estimated" else None)
-    tracked = [second.update(frame.image, poses[i], frame.timestamp_us)
-               for i, frame in enumerate(iter_frames(path))]  # fmt: skip
+    known_floor = floor if floor.source == "estimated" else None
+    second = Tracker(cam, floor=known_floor)
+    unfiltered = Tracker(cam, CLIP_OPTIONS, floor=known_floor)  # as a clip's second pass
+    tracked, clip_fitted = [], []
+    for i, frame in enumerate(iter_frames(path)):
+        tracked.append(second.update(frame.image, poses[i], frame.timestamp_us))
+        clip_fitted.append(unfiltered.update(frame.image, poses[i], frame.timestamp_us))
     plane = second.floor.plane
     known = second.floor.source != "default"
     fps = info.fps or 25.0
@@ -353,7 +365,8 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
     off = locked(tracked, fps, FootLockOptions(mode="off"), [plane] * n, [known] * n)
     out["off"] = motion_figures(off, fps)
     out["auto"] = motion_figures(live, fps)
-    out["clip"] = motion_figures(refine_clip(tracked, live, fps, [plane] * n), fps)
+    clip_live = locked(clip_fitted, fps, FootLockOptions(), [plane] * n, [known] * n)
+    out["clip"] = motion_figures(refine_clip(clip_fitted, clip_live, fps, [plane] * n), fps)
     return out
 
 

@@ -7,7 +7,10 @@ and per run of consecutive frames:
 1. **Zero-phase smoothing** of the fitted pose: θ's angles (unwrapped) and the world root
    (as the foot lock placed it: on the floor, re-placements spread; a root height that jumps
    for less than ``spike_s`` takes its running median, ``despike``) through a Gaussian of
-   ``smooth_s`` seconds, forward and backward alike (no lag).
+   ``smooth_s`` seconds, forward and backward alike (no lag). A clip's Stage III runs with
+   its 1€ input filters off (``worker.stage3.Stage3Tracker(record=True)``), so this smoothing
+   is the only one: the fit's feet, and the contacts found from them, are not late (the
+   1€-filtered fit lagged the synthetic walkers' truth by 2–3 frames at 30 fps).
 2. **The gait** (``gait_states``): the stride advances with the distance walked (a walker's
    stride at each speed, ``stride_length``), each foot standing for ``duty`` of it, the
    right half a stride after the left, the stride's start the one that best matches how far
@@ -77,7 +80,7 @@ class RefineOptions:
     floating over the floor for longer than this is put on it (``ground_shift``; under it, at
     once). feet: the foot lock's settings (reach, heights)."""
 
-    smooth_s: float = 0.05
+    smooth_s: float = 0.08
     swing_lift: float = 0.1
     drop_spread_s: float = 0.15
     duty: float = 0.6

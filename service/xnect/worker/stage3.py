@@ -130,7 +130,9 @@ class Stage3Tracker:
         """known_floor: a ``tracking.floor.Floor`` known before the first frame (a clip's
         first pass); foot_lock: the mode when the session's options leave it
         (``contacts.py``); record: keep every frame's people (as fitted and after the foot
-        lock) and floor, for ``refined`` (a clip's)."""
+        lock) and floor, for ``refined`` (a clip's: its Stage III inputs then go unfiltered,
+        the refinement's zero-phase smoothing taking the 1€ filters' place without their
+        lag)."""
         from xnect.tracking.camera import Camera
         from xnect.tracking.camera import GroundPlane as Ground
         from xnect.tracking.contacts import FootLock, FootLockOptions
@@ -146,7 +148,10 @@ class Stage3Tracker:
                         math.radians(ground.roll_deg))
         )  # fmt: skip
         cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, floor)
-        self._tracker = Tracker(cam, tracker_options(TrackerOptions(), options), known_floor)
+        base = TrackerOptions()
+        if record:  # a clip: refined with no lag at its end, so its inputs are not 1€-filtered
+            base = dataclasses.replace(base, filter_2d=UNFILTERED, filter_3d=UNFILTERED)
+        self._tracker = Tracker(cam, tracker_options(base, options), known_floor)
         mode = options.foot_lock or foot_lock
         self._feet = FootLock(FootLockOptions(mode=mode))  # type: ignore[arg-type]
         self.max_people = options.max_people
@@ -200,6 +205,16 @@ class Stage3Tracker:
     def floor_state(self) -> Any:
         """The tracker's ``tracking.floor.Floor`` (the plane, its confidence and source)."""
         return self._tracker.floor
+
+
+def _unfiltered() -> Any:
+    """1€ settings that pass their input through (a cutoff far above any frame rate)."""
+    from xnect.tracking.one_euro import OneEuroParams
+
+    return OneEuroParams(min_cutoff=1e4, beta=0.0, d_cutoff=1.0)
+
+
+UNFILTERED = _unfiltered()
 
 
 def tracker_options(base: Any, options: SessionOptions) -> Any:
