@@ -38,6 +38,7 @@ from xnect.tracking.refine import (
     gait_states,
     gait_template,
     ground_shift,
+    own_stances,
     refine_clip,
     stride_length,
 )
@@ -290,3 +291,23 @@ def test_gait_states_alternate_the_feet_of_a_walker() -> None:
     # each foot stands while it is ahead of its hip going back: where the template says
     truth = np.stack([np.mod(phase + 0.3, 1) < 0.6, np.mod(phase + 0.8, 1) < 0.6], 1)
     assert np.mean(planted == truth) > 0.95
+
+
+def test_own_stances_follow_feet_that_walk_and_leave_feet_that_only_follow_the_body() -> None:
+    fps, n = 30.0, 120
+    t = np.arange(n) / fps
+    root = np.stack([np.zeros(n), np.full(n, 0.9), 1.2 * t], axis=1)
+    phase = np.mod(t, 1.0)  # one stride a second: each foot stands 0.6 s of it
+    stands = np.stack([phase < 0.6, np.mod(phase + 0.5, 1.0) < 0.6], axis=1)
+    ankles = np.zeros((n, 2, 3))
+    z = np.zeros((n, 2))
+    for f in (0, 1):  # still while it stands, three times the body's speed while it swings
+        step = np.where(stands[:, f], 0.0, 3.0 * 1.2 / fps)
+        z[:, f] = np.cumsum(step)
+    ankles[..., 2] = z
+    gait = np.where(np.mod(phase[:, None] + [0.3, 0.8], 1.0) < 0.6, PLANTED, SWING)
+    own = own_stances(gait, ankles, root, fps)
+    assert np.mean((own == PLANTED) == stands) > 0.9
+    # feet that move with the body (a fit whose legs do not walk): the gait's states stay
+    follow = root[:, None, :] + np.array([[0.1, -0.8, 0.0], [-0.1, -0.8, 0.0]])
+    np.testing.assert_array_equal(own_stances(gait, follow, root, fps), gait)

@@ -20,8 +20,10 @@ and per run of consecutive frames:
    the body walks on beyond reach ends there); between two stances the foot moves on one
    minimum-jerk path from the first place to the next, raised by ``contacts.swing_point``'s
    lift (``swing_lift``, at most half the step's length), and turns from the first foot's
-   heading to the next's. (Live, the foot lock decides from the frames so far, and steers a
-   swing toward where the fitted foot is now: the target moves as the fit does.)
+   heading to the next's. Where the fitted legs walk for themselves (their feet stand still
+   in turn: ``own_stances``), each foot's stances are where its own ankle is slower than the
+   body. (Live, the foot lock decides from the frames so far, and steers a swing toward
+   where the fitted foot is now: the target moves as the fit does.)
 3. **Reach**: the pelvis lowered where a planted foot is beyond the leg's reach (the need per
    frame, spread by a sliding maximum of ``drop_spread_s`` and smoothed the same way), then the
    legs solved onto the feet (``contacts.solve_legs``: two-bone IK and the ankle's aim, written
@@ -148,6 +150,41 @@ def stride_length(speed: np.ndarray, size: float) -> np.ndarray:
     """A walker's stride (two steps), metres, at each speed (m/s) and size: 0.55 + 0.7 v
     (about 1.4 m at 1.2 m/s, 0.95 m at 0.6 m/s), within 0.5–1.6, × size."""
     return np.asarray(np.clip(0.55 + 0.7 * speed, 0.5, 1.6) * size)
+
+
+def own_stances(
+    state: np.ndarray,
+    ankles: np.ndarray,
+    root: np.ndarray,
+    fps: float,
+    ratio: float = 1.0,
+    window: int = 5,
+) -> np.ndarray:
+    """The gait's states (N, 2) with each foot's stances where the fitted foot itself stands:
+    where the pose's own ankle (N, 2, 3) is slow over the floor against the body's (root
+    (N, 3)) speed (``ratio`` × it, the slow frames' runs cleaned by a ``window``-frame
+    median), when that tells stance from swing: a fit whose legs walk has 30–75 % of its
+    moving frames' feet slow and almost never neither foot (under 8 %: one stands while the
+    other swings); one whose feet only follow the body (vtest.avi's small far people: 10–50 %
+    of frames with neither) keeps the gait's states."""
+    if len(state) < 5:
+        return state
+    vel = np.gradient(ankles[..., [0, 2]], axis=0) * fps  # (N, 2, 2)
+    speed = np.linalg.norm(vel, axis=-1)  # (N, 2)
+    body = np.linalg.norm(np.gradient(root[:, [0, 2]], axis=0) * fps, axis=-1)  # (N,)
+    moving = body > 0.3
+    if moving.sum() < 10:
+        return state
+    slow = speed < ratio * body[:, None]
+    slow = median_filter(slow.astype(np.int8), size=(window, 1), mode="nearest").astype(bool)
+    share = slow[moving].mean()
+    neither = (~slow[moving]).all(axis=1).mean()  # a walker stands on a foot: rarely neither
+    if not (0.3 <= share <= 0.75 and neither < 0.08):
+        return state
+    out = state.copy()
+    walk = moving[:, None] & (state != FREE)
+    out[walk] = np.where(slow[walk], PLANTED, SWING)
+    return out
 
 
 def gait_template(phase: np.ndarray, duty: float) -> np.ndarray:
@@ -346,6 +383,7 @@ def _refine_run(
     world[..., 1] += shift[:, None]
     soles = soles + shift[:, None]
     state = gait_states(root, world[:, HIP], world[:, ANKLE], soles, fps, size, options)
+    state = own_stances(state, world[:, ANKLE], root, fps)
     pose = forward_kinematics(theta, offsets)
     hinges = np.einsum("nab,nfb->nfa", m, pose.world[:, HIP][..., 0])  # (N, 2, 3) world
     foot = float(np.median([toe_length(p) for p in fitted]))
