@@ -343,7 +343,7 @@ def video(path: Path, estimator: Any, fov_deg: float) -> dict[str, Any]:
         poses.append(stream.estimate(estimator, frame.image))
         before.append(tracker.update(frame.image, poses[-1], frame.timestamp_us))
     floor = tracker.floor
-    known_floor = floor if floor.source == "estimated" else None
+    known_floor = tracker.estimated_floor
     second = Tracker(cam, floor=known_floor)
     unfiltered = Tracker(cam, CLIP_OPTIONS, floor=known_floor)  # as a clip's second pass
     tracked, clip_fitted = [], []

@@ -269,11 +269,7 @@ def _find_floor(
             bar.update(1)  # type: ignore[attr-defined]
     finally:
         bar.close()  # type: ignore[attr-defined]
-    found = getattr(tracker, "floor_state", None)
-    floor = found if found is not None and found.source == "estimated" else None
-    if floor is not None and floor.confidence < 0.5:  # FloorOptions.found_confidence
-        floor = None
-    return poses, floor
+    return poses, getattr(tracker, "estimated_floor", None)
 
 
 def _read_character(args: argparse.Namespace) -> tuple[bytes, str, dict[str, str] | None] | None:

@@ -11,19 +11,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from _support.browser import CHROMIUM, chromium_page
+
 JS = Path(__file__).resolve().parents[1] / "js"
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--enable-unsafe-swiftshader",
-]  # fmt: skip  (as tests/viewer/test_viewer_page.py)
 ORIGIN = "http://xnect.test"
 _TYPES = {".html": "text/html", ".js": "text/javascript", ".mjs": "text/javascript",
           ".json": "application/json", ".glb": "model/gltf-binary",
@@ -60,21 +50,12 @@ def open_page(files: dict[str, Path]) -> Iterator[tuple[Any, list[str]]]:
             kind = _TYPES.get(file.suffix, "application/octet-stream")
             route.fulfill(body=file.read_bytes(), content_type=kind)
 
-    console: list[str] = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS,
-                                     headless=True)  # fmt: skip
-        try:
-            page = browser.new_page(viewport={"width": 800, "height": 600})
-            page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
-            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
-            page.route(f"{ORIGIN}/**", serve)
-            page.goto(f"{ORIGIN}/page.html")
-            page.wait_for_function("() => window.xnectTest && window.xnectTest.ready",
-                                   timeout=60_000)  # fmt: skip
-            yield page, console
-        finally:
-            browser.close()
+    with sync_playwright() as pw, chromium_page(pw, 800, 600) as (page, console):
+        page.route(f"{ORIGIN}/**", serve)
+        page.goto(f"{ORIGIN}/page.html")
+        page.wait_for_function("() => window.xnectTest && window.xnectTest.ready",
+                               timeout=60_000)  # fmt: skip
+        yield page, console
 
 
 def errors(console: list[str]) -> list[str]:

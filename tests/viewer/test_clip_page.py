@@ -17,8 +17,9 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from _support.browser import CHROMIUM, chromium_page
 from _support.server import REPO, LiveServer, video_frames
-from test_viewer_page import CHROMIUM, CHROMIUM_ARGS, skeleton_pixels
+from test_viewer_page import skeleton_pixels
 from xnect.api.routes.clips import video_media_type
 
 KEY = "clip-page-key-0123456789"
@@ -258,70 +259,61 @@ def test_clip_page_plays_the_motion_beside_the_video(
     summary = {"floor": {"source": "estimated", "height_m": 6.1}, "people": [
         {"id": 1, "seconds": 2.9, "fs": 0.012, "jitter": 0.4, "uncertain_frames": 3},
         {"id": 4, "seconds": 1.5, "fs": 0.02, "jitter": 0.7, "uncertain_frames": 0}]}  # fmt: skip
-    console: list[str] = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS,
-                                     headless=True)  # fmt: skip
-        try:
-            page = browser.new_page(viewport={"width": 1400, "height": 800})
-            page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
-            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
-            if kind == "webm":
-                # the secrets in the URL (as a client prints it); a quality summary added to
-                # the clip's status, as the worker will give one
-                def with_summary(route: Any) -> None:
-                    response = route.fetch()
-                    route.fulfill(response=response, json={**response.json(), "summary": summary})
+    with sync_playwright() as pw, chromium_page(pw, 1400, 800) as (page, console):
+        if kind == "webm":
+            # the secrets in the URL (as a client prints it); a quality summary added to
+            # the clip's status, as the worker will give one
+            def with_summary(route: Any) -> None:
+                response = route.fetch()
+                route.fulfill(response=response, json={**response.json(), "summary": summary})
 
-                page.route(re.compile(rf".*/v1/clips/{clip['id']}$"), with_summary)
-                page.goto(f"{guarded.url}/viewer/clip?clip={clip['id']}&token={clip['token']}"
-                          f"&api_key={KEY}")  # fmt: skip
-            else:  # the key and the token pasted into the fields
-                page.goto(f"{guarded.url}/viewer/clip?clip={clip['id']}")
-                page.wait_for_function(
-                    "() => /HTTP 401/.test(document.getElementById('message').textContent)"
-                )
-                page.fill("#api-key", KEY)
-                page.fill("#clip-token", clip["token"])
-                page.click("#open")
-            page.wait_for_function("() => window.xnectClip.ready()", timeout=60_000)
-            assert page.evaluate("window.xnectClip.mode()") == mode
-            search = page.evaluate("location.search")
-            stored = page.evaluate(
-                f"[sessionStorage.getItem('xnect.api_key'),"
-                f" sessionStorage.getItem('xnect.clip_token.{clip['id']}')]"
+            page.route(re.compile(rf".*/v1/clips/{clip['id']}$"), with_summary)
+            page.goto(f"{guarded.url}/viewer/clip?clip={clip['id']}&token={clip['token']}"
+                      f"&api_key={KEY}")  # fmt: skip
+        else:  # the key and the token pasted into the fields
+            page.goto(f"{guarded.url}/viewer/clip?clip={clip['id']}")
+            page.wait_for_function(
+                "() => /HTTP 401/.test(document.getElementById('message').textContent)"
             )
-            people = page.evaluate("window.xnectClip.people()")
-            listed = page.locator("#people li").all_inner_texts()
-            note = page.locator("#picture-note").inner_text()
-            clips_listed = page.locator("#clips li").all_inner_texts()
-            quality = page.locator("#quality").is_visible()
-            table = page.locator("#summary table").all_inner_texts() if quality else []
+            page.fill("#api-key", KEY)
+            page.fill("#clip-token", clip["token"])
+            page.click("#open")
+        page.wait_for_function("() => window.xnectClip.ready()", timeout=60_000)
+        assert page.evaluate("window.xnectClip.mode()") == mode
+        search = page.evaluate("location.search")
+        stored = page.evaluate(
+            f"[sessionStorage.getItem('xnect.api_key'),"
+            f" sessionStorage.getItem('xnect.clip_token.{clip['id']}')]"
+        )
+        people = page.evaluate("window.xnectClip.people()")
+        listed = page.locator("#people li").all_inner_texts()
+        note = page.locator("#picture-note").inner_text()
+        clips_listed = page.locator("#clips li").all_inner_texts()
+        quality = page.locator("#quality").is_visible()
+        table = page.locator("#summary table").all_inner_texts() if quality else []
 
-            # two frames where the same people are in the clip
-            both = [p for p in people if p["first"] <= 4 and p["first"] + p["frames"] > 26]
-            assert both, people
-            canvas_a, grey_a = at_frame(page, 4)
-            canvas_b, grey_b = at_frame(page, 26)
-            page.screenshot(path=str(tmp_path / f"clip_{kind}.png"))
-            # hide the person seen longest: the picture changes, the others stay
-            hidden = max(both, key=lambda p: p["frames"])
-            page.uncheck(f"#person-{hidden['id']}")
-            page.wait_for_function(
-                f"() => !window.xnectClip.people().find((p) => p.id === {hidden['id']}).visible"
-            )
-            page.wait_for_timeout(150)
-            canvas_hidden = page.locator("#canvas3d").screenshot()
-            page.check(f"#person-{hidden['id']}")
-            # play: the time runs, the picture follows
-            page.click("#play")
-            page.wait_for_timeout(600)
-            page.wait_for_function(
-                "() => window.xnectClip.frame() < 26 || window.xnectClip.frame() >= 29"
-            )  # from 26: to the end, or again from 0
-            page.click("#play")
-        finally:
-            browser.close()
+        # two frames where the same people are in the clip
+        both = [p for p in people if p["first"] <= 4 and p["first"] + p["frames"] > 26]
+        assert both, people
+        canvas_a, grey_a = at_frame(page, 4)
+        canvas_b, grey_b = at_frame(page, 26)
+        page.screenshot(path=str(tmp_path / f"clip_{kind}.png"))
+        # hide the person seen longest: the picture changes, the others stay
+        hidden = max(both, key=lambda p: p["frames"])
+        page.uncheck(f"#person-{hidden['id']}")
+        page.wait_for_function(
+            f"() => !window.xnectClip.people().find((p) => p.id === {hidden['id']}).visible"
+        )
+        page.wait_for_timeout(150)
+        canvas_hidden = page.locator("#canvas3d").screenshot()
+        page.check(f"#person-{hidden['id']}")
+        # play: the time runs, the picture follows
+        page.click("#play")
+        page.wait_for_timeout(600)
+        page.wait_for_function(
+            "() => window.xnectClip.frame() < 26 || window.xnectClip.frame() >= 29"
+        )  # from 26: to the end, or again from 0
+        page.click("#play")
     keep = os.environ.get("XNECT_TEST_ARTIFACTS")
     if keep:
         Path(keep).mkdir(parents=True, exist_ok=True)

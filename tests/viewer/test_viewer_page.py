@@ -12,15 +12,9 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from _support.browser import CHROMIUM, chromium_page
 from _support.server import LiveServer, video_frames
 from xnect_client import Client
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--enable-unsafe-swiftshader",
-]  # fmt: skip
 
 
 def skeleton_pixels(png: bytes) -> int:
@@ -82,93 +76,84 @@ def test_viewer_draws_a_live_session(
 
     client, session = live_session
     url = client.viewer_url(session.id, session.token)  # type: ignore[attr-defined]
-    console: list[str] = []
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS,
-                                     headless=True)  # fmt: skip
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
-            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
-            page.goto(url)
-            # vtest.avi has frames where nobody is detected, and results may arrive in bursts:
-            # read the ids in the same evaluation that sees people, and take the 3D view when
-            # the latest result holds people (a few tries).
-            seen_people = (
-                "() => { const t = document.getElementById('people-ids').textContent;"
-                " return Number(document.getElementById('results-count').textContent) >= 8"
-                " && Number(document.getElementById('people-count').textContent) >= 1"
-                " && /[0-9]/.test(t) ? t : null; }"
-            )
-            ids = page.wait_for_function(seen_people, timeout=120_000).json_value()
-            shot = tmp_path / "viewer.png"
-            coloured = 0
-            for _ in range(8):
-                page.wait_for_function(seen_people, timeout=60_000)
-                page.wait_for_timeout(100)  # a few animation frames after the result
-                canvas = page.locator("#canvas3d").screenshot()
-                page.screenshot(path=str(shot))
-                coloured = skeleton_pixels(canvas)
-                if coloured > 300:
-                    break
-            # everyone on screen (vtest's walkers are 5-15 m away), and distinct colours
-            visible = page.wait_for_function(
-                "() => { const v = window.xnectViewer.visibleJoints();"
-                " return v.total > 0 ? v : null; }", timeout=60_000,
-            ).json_value()  # fmt: skip
-            page.screenshot(path=str(tmp_path / "viewer_people.png"))
-            palette = page.evaluate(
-                "() => [...Array(40).keys()].map((i) => window.xnectViewer.colorOf(i))"
-            )
-            # Once the floor is found from the walkers' feet, the grid is that floor (y = 0 of
-            # the world frame the skeletons are drawn in).
-            floor = page.wait_for_function(
-                "() => { const f = window.xnectViewer.floor();"
-                " return f && f.confidence >= 0.5 ? f : null; }", timeout=120_000,
-            ).json_value()  # fmt: skip
-            page.wait_for_timeout(200)
-            grid_y = page.evaluate("window.xnectViewer.grid.position.y")
-            listed = page.locator("#sessions li").all_inner_texts()
-            state = page.locator("#state").inner_text()
-            before = page.evaluate("window.xnectViewer.camera.position.toArray()")
-            box = page.locator("#canvas3d").bounding_box()
-            assert box is not None
-            cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-            page.mouse.move(cx, cy)
-            page.mouse.down()
-            page.mouse.move(cx + 200, cy + 60, steps=8)
-            page.mouse.up()
-            page.wait_for_timeout(300)
-            after = page.evaluate("window.xnectViewer.camera.position.toArray()")
-            # The 2D view shows the session's video under the skeletons of the same frame:
-            # the picture read back at a quarter of the canvas's resolution (grey levels).
-            under = page.wait_for_function(
-                """() => { const v = window.xnectViewer.video();
-                   if (v.drawn === null || v.result !== v.drawn) return null;
-                   const c = document.getElementById('view2d');
-                   const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                   const grey = [];
-                   for (let y = 0; y < c.height; y += 4) for (let x = 0; x < c.width; x += 4) {
-                     const i = 4 * (y * c.width + x);
-                     grey.push(0.299 * d[i] + 0.587 * d[i + 1] + 0.114 * d[i + 2]); }
-                   return { ...v, canvas: [c.width, c.height], grey }; }""",
-                timeout=60_000,
-            ).json_value()  # fmt: skip
-            # Video off: the 2D view draws the skeletons alone again (counted below).
-            page.uncheck("#video")
-            page.wait_for_function(
-                "() => { const v = window.xnectViewer.video();"
-                " return v.drawn === null && v.frame === null && v.result !== null; }",
-                timeout=60_000,
-            )  # fmt: skip
-            drawn_2d = page.evaluate(
-                """() => { const c = document.getElementById('view2d');
-                   const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                   let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++;
-                   return n; }"""
-            )
-        finally:
-            browser.close()
+    with sync_playwright() as pw, chromium_page(pw, 1280, 800) as (page, console):
+        page.goto(url)
+        # vtest.avi has frames where nobody is detected, and results may arrive in bursts:
+        # read the ids in the same evaluation that sees people, and take the 3D view when
+        # the latest result holds people (a few tries).
+        seen_people = (
+            "() => { const t = document.getElementById('people-ids').textContent;"
+            " return Number(document.getElementById('results-count').textContent) >= 8"
+            " && Number(document.getElementById('people-count').textContent) >= 1"
+            " && /[0-9]/.test(t) ? t : null; }"
+        )
+        ids = page.wait_for_function(seen_people, timeout=120_000).json_value()
+        shot = tmp_path / "viewer.png"
+        coloured = 0
+        for _ in range(8):
+            page.wait_for_function(seen_people, timeout=60_000)
+            page.wait_for_timeout(100)  # a few animation frames after the result
+            canvas = page.locator("#canvas3d").screenshot()
+            page.screenshot(path=str(shot))
+            coloured = skeleton_pixels(canvas)
+            if coloured > 300:
+                break
+        # everyone on screen (vtest's walkers are 5-15 m away), and distinct colours
+        visible = page.wait_for_function(
+            "() => { const v = window.xnectViewer.visibleJoints();"
+            " return v.total > 0 ? v : null; }", timeout=60_000,
+        ).json_value()  # fmt: skip
+        page.screenshot(path=str(tmp_path / "viewer_people.png"))
+        palette = page.evaluate(
+            "() => [...Array(40).keys()].map((i) => window.xnectViewer.colorOf(i))"
+        )
+        # Once the floor is found from the walkers' feet, the grid is that floor (y = 0 of
+        # the world frame the skeletons are drawn in).
+        floor = page.wait_for_function(
+            "() => { const f = window.xnectViewer.floor();"
+            " return f && f.confidence >= 0.5 ? f : null; }", timeout=120_000,
+        ).json_value()  # fmt: skip
+        page.wait_for_timeout(200)
+        grid_y = page.evaluate("window.xnectViewer.grid.position.y")
+        listed = page.locator("#sessions li").all_inner_texts()
+        state = page.locator("#state").inner_text()
+        before = page.evaluate("window.xnectViewer.camera.position.toArray()")
+        box = page.locator("#canvas3d").bounding_box()
+        assert box is not None
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(cx, cy)
+        page.mouse.down()
+        page.mouse.move(cx + 200, cy + 60, steps=8)
+        page.mouse.up()
+        page.wait_for_timeout(300)
+        after = page.evaluate("window.xnectViewer.camera.position.toArray()")
+        # The 2D view shows the session's video under the skeletons of the same frame:
+        # the picture read back at a quarter of the canvas's resolution (grey levels).
+        under = page.wait_for_function(
+            """() => { const v = window.xnectViewer.video();
+               if (v.drawn === null || v.result !== v.drawn) return null;
+               const c = document.getElementById('view2d');
+               const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+               const grey = [];
+               for (let y = 0; y < c.height; y += 4) for (let x = 0; x < c.width; x += 4) {
+                 const i = 4 * (y * c.width + x);
+                 grey.push(0.299 * d[i] + 0.587 * d[i + 1] + 0.114 * d[i + 2]); }
+               return { ...v, canvas: [c.width, c.height], grey }; }""",
+            timeout=60_000,
+        ).json_value()  # fmt: skip
+        # Video off: the 2D view draws the skeletons alone again (counted below).
+        page.uncheck("#video")
+        page.wait_for_function(
+            "() => { const v = window.xnectViewer.video();"
+            " return v.drawn === null && v.frame === null && v.result !== null; }",
+            timeout=60_000,
+        )  # fmt: skip
+        drawn_2d = page.evaluate(
+            """() => { const c = document.getElementById('view2d');
+               const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+               let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++;
+               return n; }"""
+        )
     keep = os.environ.get("XNECT_TEST_ARTIFACTS")
     if keep:
         Path(keep).mkdir(parents=True, exist_ok=True)

@@ -50,6 +50,7 @@ from xnect.skeleton import JOINT_NAMES, REST_OFFSETS
 from xnect.tracking.camera import GroundPlane
 from xnect.tracking.kinematics import (
     DOF_LAYOUT,
+    Pose,
     clip_to_limits,
     euler_to_matrix,
     forward_kinematics,
@@ -327,19 +328,24 @@ class FootLock:
                 velocity = step / dt[i] + s.velocity
                 speed[i] = np.linalg.norm(velocity[:, [0, 2]], axis=-1)
         prob = contact_probability(height.ravel(), speed.ravel(), opt).reshape(-1, 2)
-        hinges = _fitted_hinges(people)
+        fitted, hinges = _fitted_hinges(people)
         self._step_states(states, world, height, speed, size, dt, hinges)
+        theta: np.ndarray | None = None
+        posed: Pose | None = None
         if opt.mode == "auto":
-            world_out, theta = self._lock(people, states, world, size, dt, height, hinges)
+            world_out, theta, posed = self._lock(people, states, world, size, dt, height,
+                                                 hinges, fitted)  # fmt: skip
         else:
-            world_out, theta = world, None
+            world_out = world
+        quats = None if posed is None else posed.quaternions()
         out = []
         for i, (p, s) in enumerate(zip(people, states, strict=True)):
             s.last_fit = ankles[i] - world[i, :1]
             s.last_out = np.stack([world_out[i, ANKLE], world_out[i, TOE]])
             s.last_us = t_us
+            solved = None if posed is None or quats is None else (quats[i], posed.local[i, 0])
             out.append(with_pose(p, world_out[i], None if theta is None else theta[i], plane,
-                                  prob[i], s.state.copy()))  # fmt: skip
+                                  prob[i], s.state.copy(), solved))  # fmt: skip
         return out
 
     def _settle_roots(
@@ -489,7 +495,8 @@ class FootLock:
     def _lock(
         self, people: list[TrackedPerson], states: list[_Feet], world: np.ndarray,
         size: np.ndarray, dt: np.ndarray, heights: np.ndarray, hinges: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        fitted: Pose,
+    ) -> tuple[np.ndarray, np.ndarray, Pose | None]:  # fmt: skip
         """Targets of the planted and swinging feet, the pelvis lowered where a planted foot
         is out of reach (feet then released), two-bone IK and the ankle's aim, θ written back
         and the skeleton posed again. Returns world joints (P, J, 3) and θ (P, D)."""
@@ -555,30 +562,31 @@ class FootLock:
         world[..., 1] -= drop[:, None]
         rows, feet = np.nonzero(active)
         if not len(rows):
-            return world, theta
+            return world, theta, None
         # A planted foot's knee keeps the hinge it planted with (its toe stays ahead of it).
         hinge = np.stack([s.hinge for s in states])[rows, feet]
         held = planted[rows, feet] & ~far[rows, feet]
         hinge = np.where(held[:, None], hinge, np.nan)  # swinging: the fitted knee's
         return solve_legs(people, world, theta, offsets, rows, feet, target[rows, feet],
-                                target_toe[rows, feet], thigh[rows, feet], shin[rows, feet],
-                                hinge)  # fmt: skip
+                          target_toe[rows, feet], thigh[rows, feet], shin[rows, feet], hinge,
+                          fitted)  # fmt: skip
 
 
 def solve_legs(
     people: list[TrackedPerson], world: np.ndarray, theta: np.ndarray, offsets: np.ndarray,
     rows: np.ndarray, feet: np.ndarray, target: np.ndarray, target_toe: np.ndarray,
-    thigh: np.ndarray, shin: np.ndarray, hinge: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    thigh: np.ndarray, shin: np.ndarray, hinge: np.ndarray, pose: Pose | None = None,
+) -> tuple[np.ndarray, np.ndarray, Pose]:  # fmt: skip
     """IK of the legs (rows, feet) onto their ankle and toe targets (F, 3) world, each
     knee's hinge near ``hinge`` (F, 3) world (NaN: the fitted knee's): θ's hip, knee and
     ankle angles, then forward kinematics of everyone, each posed about its root in
-    ``world`` (P, J, 3). Returns world joints (P, J, 3) and θ (P, D)."""
+    ``world`` (P, J, 3). pose: the forward kinematics of θ as given, where the caller has
+    it. Returns world joints (P, J, 3), θ (P, D) and the forward kinematics of that θ."""
     # Work in each person's root frame: world = R_root_world · (camera pose − root) + root.
     # The fitted camera-frame pose gives the pelvis's rotation G_p (camera frame) and the
     # person's world ← camera rotation M (from the world joints of two frames' worth of
     # the same skeleton: M = W · C⁻¹ with the root's world and camera rotations).
-    pose = forward_kinematics(theta, offsets)
+    pose = forward_kinematics(theta, offsets) if pose is None else pose
     m = np.stack([world_from_camera(q) for q in people])  # (P, 3, 3)
     mr = m[rows]
     hip = world[rows, HIP[feet]]
@@ -611,12 +619,13 @@ def solve_legs(
     # are the fit's prior: the solution bends the knee the right way and keeps the hinge).
     knee = _DOF["knee"]
     theta[:, knee] = clip_to_limits(theta)[:, knee]
-    posed = forward_kinematics(theta, offsets).positions  # camera frame, root as before
+    solved = forward_kinematics(theta, offsets)
+    posed = solved.positions  # camera frame, root as before
     out = world.copy()
     touched = np.unique(rows)
     rel = posed[touched] - posed[touched, :1]
     out[touched] = world[touched, :1] + np.einsum("pab,pjb->pja", m[touched], rel)
-    return out, theta
+    return out, theta, solved
 
 
 def level(hinge: np.ndarray) -> np.ndarray:
@@ -634,13 +643,15 @@ def flat_foot(hinge: np.ndarray, toe_length: float) -> np.ndarray:
     return np.asarray(toe_length * (ahead * -_TOE_REST[2] - np.array([0.0, _TOE_REST[1], 0.0])))
 
 
-def _fitted_hinges(people: list[TrackedPerson]) -> np.ndarray:
-    """(P, 2, 3) the knees' hinge axes (the hips' x axes) of the fitted poses, world frame."""
+def _fitted_hinges(people: list[TrackedPerson]) -> tuple[Pose, np.ndarray]:
+    """The fitted poses' forward kinematics, and their knees' hinge axes (the hips' x axes)
+    (P, 2, 3), world frame."""
     theta = np.stack([p.dofs for p in people]).astype(np.float64)
     offsets = np.stack([p.bone_offsets for p in people]).astype(np.float64)
-    g = forward_kinematics(theta, offsets).world[:, HIP][..., 0]  # (P, 2, 3) camera frame
+    pose = forward_kinematics(theta, offsets)
+    g = pose.world[:, HIP][..., 0]  # (P, 2, 3) camera frame
     m = np.stack([world_from_camera(p) for p in people])
-    return np.asarray(np.einsum("pab,pfb->pfa", m, g))
+    return pose, np.asarray(np.einsum("pab,pfb->pfa", m, g))
 
 
 def toe_length(person: TrackedPerson) -> float:
@@ -677,9 +688,11 @@ def quaternion_matrix(q: np.ndarray) -> np.ndarray:
 def with_pose(
     person: TrackedPerson, world: np.ndarray, theta: np.ndarray | None, plane: GroundPlane,
     probability: np.ndarray, state: np.ndarray,
+    solved: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TrackedPerson:  # fmt: skip
     """The person with its world joints (J, 3), θ (None: unchanged) and contacts replaced,
-    the camera-frame joints, root and rotations made to agree."""
+    the camera-frame joints, root and rotations made to agree. solved: θ's rotations (J, 4)
+    and its root's local rotation (3, 3), where the caller posed everyone at once."""
     if theta is None and np.array_equal(world, person.world_joints):
         return replace(person, contacts=probability, contact_state=state)
     m = world_from_camera(person)
@@ -689,9 +702,11 @@ def with_pose(
     if theta is not None:
         from scipy.spatial.transform import Rotation
 
-        pose = forward_kinematics(theta[None], person.bone_offsets[None])
-        rotations = pose.quaternions()[0]
-        world_q = Rotation.from_matrix(m @ pose.local[0, 0]).as_quat(canonical=True)
+        if solved is None:
+            pose = forward_kinematics(theta[None], person.bone_offsets[None])
+            solved = (pose.quaternions()[0], pose.local[0, 0])
+        rotations = solved[0]
+        world_q = Rotation.from_matrix(m @ solved[1]).as_quat(canonical=True)
         dofs = theta.copy()
     dofs[0:3] = camera[0]
     return replace(

@@ -370,7 +370,8 @@ def _refine_run(
     root[:, 1] = heights
     root = _smooth(root, sigma)
     m = np.stack([world_from_camera(p) for p in fitted])  # (N, 3, 3)
-    rel = forward_kinematics(theta, offsets).positions
+    pose = forward_kinematics(theta, offsets)  # θ as smoothed: posed once for the run
+    rel = pose.positions
     world = root[:, None] + np.einsum("nab,njb->nja", m, rel - rel[:, :1])
     # The feet: which stands when (the gait over the clip), placed where the pose put them.
     size = float(np.median([size_of(p) for p in fitted]))
@@ -384,7 +385,6 @@ def _refine_run(
     soles = soles + shift[:, None]
     state = gait_states(root, world[:, HIP], world[:, ANKLE], soles, fps, size, options)
     state = own_stances(state, world[:, ANKLE], root, fps)
-    pose = forward_kinematics(theta, offsets)
     hinges = np.einsum("nab,nfb->nfa", m, pose.world[:, HIP][..., 0])  # (N, 2, 3) world
     foot = float(np.median([toe_length(p) for p in fitted]))
     thigh = np.linalg.norm(offsets[:, KNEE], axis=-1)
@@ -422,10 +422,12 @@ def _refine_run(
     active = np.isfinite(target[..., 0])
     rows, feet = np.nonzero(active)
     if len(rows):
-        world, theta = solve_legs(
+        world, theta, pose = solve_legs(
             fitted, world, theta, offsets, rows, feet, target[rows, feet],
             target_toe[rows, feet], thigh[rows, feet], shin[rows, feet], hinge[rows, feet],
+            pose,
         )  # fmt: skip
+    quats = pose.quaternions()  # θ's, posed once for the whole run
     return [
         with_pose(
             replace(p, bone_offsets=offsets[k]),
@@ -434,6 +436,7 @@ def _refine_run(
             planes[k],
             q.contacts,
             planted_state(state[k], planted[k]),
+            (quats[k], pose.local[k, 0]),
         )
         for k, (p, q) in enumerate(zip(fitted, locked, strict=True))
     ]

@@ -434,6 +434,13 @@ class Tracker:
         return self._floor.floor
 
     @property
+    def estimated_floor(self) -> Floor | None:
+        """The floor estimated from the feet well enough to place people by (``FloorOptions.
+        found_confidence``), or None (the default, or given)."""
+        floor = self._floor.floor
+        return floor if floor.source == "estimated" and self._floor.found else None
+
+    @property
     def floor_found_at(self) -> int | None:
         """Index of the update at which the estimated floor was first found (None: not yet,
         or given)."""

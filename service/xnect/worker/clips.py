@@ -651,10 +651,7 @@ class ClipRunner:
     def _second_pass(self, run: _Run) -> None:
         """The first pass is over: the video again from its start, Stage III afresh on the
         floor it found (the default where it found none, as a live session starts)."""
-        floor = getattr(run.tracker, "floor_state", None)
-        known = floor if floor is not None and floor.source == "estimated" else None
-        if known is not None and known.confidence < 0.5:  # FloorOptions.found_confidence
-            known = None
+        known = getattr(run.tracker, "estimated_floor", None)
         run.cap.release()
         cap = cv2.VideoCapture(str(self.store.folder(run.row.id) / INPUT_NAME))
         if not cap.isOpened():

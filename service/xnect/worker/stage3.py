@@ -206,6 +206,12 @@ class Stage3Tracker:
         """The tracker's ``tracking.floor.Floor`` (the plane, its confidence and source)."""
         return self._tracker.floor
 
+    @property
+    def estimated_floor(self) -> Any:
+        """The floor found from the feet (``Tracker.estimated_floor``), or None: what a
+        clip's first pass hands its second."""
+        return self._tracker.estimated_floor
+
 
 def _unfiltered() -> Any:
     """1€ settings that pass their input through (a cutoff far above any frame rate)."""
